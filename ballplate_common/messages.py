@@ -1,0 +1,292 @@
+"""Typed, versioned message schemas of the bus: each defined once, here.
+
+Every message is a msgspec Struct encoded as msgpack. Its tag, ``"<Name>/<version>"``, travels with it,
+so a receiver expecting ``JointCommand/1`` rejects ``JointCommand/2`` (or anything else) at decode time.
+After decoding, :func:`decode` runs the message's own ``validate()`` (finite numbers, sizes, ranges);
+any failure raises :class:`MessageError` with a one-line reason, never a crash.
+
+Bump a message's version whenever its fields change meaning or layout.
+"""
+from __future__ import annotations
+
+import math
+from typing import Literal, TypeVar
+
+import msgspec
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected schema."""
+
+
+def _finite(name: str, *values: float) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise MessageError(f"{name} is not finite ({v!r})")
+
+
+def _finite_seq(name: str, values, length: int | None = None) -> None:
+    if length is not None and len(values) != length:
+        raise MessageError(f"{name} has {len(values)} values, expected {length}")
+    for v in values:
+        if not math.isfinite(v):
+            raise MessageError(f"{name} contains a non-finite value ({v!r})")
+
+
+class Message(msgspec.Struct, frozen=True, tag_field="schema", kw_only=True):
+    """Base of all bus messages. ``stamp`` is the capture / compute time in seconds of the bus clock
+    (simulated time in lockstep, the driver's monotonic clock in realtime); ``seq`` counts per publisher."""
+
+    stamp: float
+    seq: int = 0
+
+    def validate(self) -> None:
+        _finite("stamp", self.stamp)
+        if self.stamp < 0:
+            raise MessageError(f"stamp is negative ({self.stamp})")
+        if self.seq < 0:
+            raise MessageError(f"seq is negative ({self.seq})")
+
+    @classmethod
+    def schema_name(cls) -> str:
+        return cls.__struct_config__.tag  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------------------------- clock
+class ClockTick(Message, frozen=True, tag="ClockTick/1"):
+    """Lockstep: simulated time ``stamp`` has been reached; participants answer with :class:`ClockAck`."""
+
+    period: float  # s until the next tick
+
+    def validate(self) -> None:
+        super().validate()
+        _finite("period", self.period)
+        if not 0 < self.period <= 1.0:
+            raise MessageError(f"period out of range ({self.period})")
+
+
+class ClockAck(Message, frozen=True, tag="ClockAck/1"):
+    """Lockstep: ``participant`` has done all its work for tick ``seq`` (its outputs were published first)."""
+
+    participant: str
+
+    def validate(self) -> None:
+        super().validate()
+        if not self.participant or len(self.participant) > 64:
+            raise MessageError("participant name empty or too long")
+
+
+# --------------------------------------------------------------------------------------------- robot
+LifecycleStateName = Literal["unconfigured", "inactive", "active", "error", "finalized"]
+
+
+class LifecycleState(Message, frozen=True, tag="LifecycleState/1"):
+    """A node's lifecycle state (ros2_control SystemInterface states)."""
+
+    node: str
+    state: LifecycleStateName
+    detail: str = ""
+
+
+class JointState(Message, frozen=True, tag="JointState/1"):
+    """Measured joint positions (rad), velocities (rad/s) and efforts (N m) of the arm."""
+
+    name: list[str]
+    position: list[float]
+    velocity: list[float]
+    effort: list[float]
+
+    def validate(self) -> None:
+        super().validate()
+        n = len(self.name)
+        if not 1 <= n <= 32:
+            raise MessageError(f"joint count out of range ({n})")
+        _finite_seq("position", self.position, n)
+        _finite_seq("velocity", self.velocity, n)
+        _finite_seq("effort", self.effort, n)
+
+
+class JointCommand(Message, frozen=True, tag="JointCommand/1"):
+    """Joint position targets (rad) with velocity feed-forward (rad/s), for the arm's joint servos."""
+
+    position: list[float]
+    velocity: list[float]
+
+    def validate(self) -> None:
+        super().validate()
+        n = len(self.position)
+        if not 1 <= n <= 32:
+            raise MessageError(f"joint count out of range ({n})")
+        _finite_seq("position", self.position, n)
+        _finite_seq("velocity", self.velocity, n)
+        for q in self.position:
+            if abs(q) > 2 * math.pi:
+                raise MessageError(f"joint position out of range ({q})")
+        for v in self.velocity:
+            if abs(v) > 20.0:
+                raise MessageError(f"joint velocity out of range ({v})")
+
+
+class CameraIntrinsicsMsg(msgspec.Struct, frozen=True):
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: list[float] = []  # OpenCV order k1 k2 p1 p2 k3; empty = none
+
+
+class StereoCalibrationMsg(Message, frozen=True, tag="StereoCalibration/1"):
+    """Calibration of the stereo pair, as a camera driver publishes it: intrinsics, and each camera's pose
+    in the world frame (4x4 row-major, camera frame = OpenCV: x right, y down, z forward)."""
+
+    left: CameraIntrinsicsMsg
+    right: CameraIntrinsicsMsg
+    world_from_left: list[float]
+    world_from_right: list[float]
+
+    def validate(self) -> None:
+        super().validate()
+        for side in (self.left, self.right):
+            if not (16 <= side.width <= 8192 and 16 <= side.height <= 8192):
+                raise MessageError("image size out of range")
+            _finite("intrinsics", side.fx, side.fy, side.cx, side.cy)
+            if side.fx <= 0 or side.fy <= 0:
+                raise MessageError("focal length must be positive")
+            _finite_seq("distortion", side.distortion)
+        _finite_seq("world_from_left", self.world_from_left, 16)
+        _finite_seq("world_from_right", self.world_from_right, 16)
+
+
+class StereoImagePair(Message, frozen=True, tag="StereoImagePair/1"):
+    """A synchronized grayscale stereo pair; ``stamp`` is the capture time. Pixels row-major, mono8."""
+
+    width: int
+    height: int
+    left: bytes
+    right: bytes
+    encoding: Literal["mono8"] = "mono8"
+
+    def validate(self) -> None:
+        super().validate()
+        if not (16 <= self.width <= 8192 and 16 <= self.height <= 8192):
+            raise MessageError(f"image size out of range ({self.width}x{self.height})")
+        n = self.width * self.height
+        if len(self.left) != n or len(self.right) != n:
+            raise MessageError("image buffer size does not match width x height")
+
+
+class GroundTruth(Message, frozen=True, tag="GroundTruth/1"):
+    """Simulation only (hardware has no such thing): the true ball pose in the plate frame, for records."""
+
+    position: list[float]       # x, y, z in the plate frame
+    quaternion: list[float]     # w, x, y, z body -> plate
+    plate_roll: float
+    plate_pitch: float
+
+    def validate(self) -> None:
+        super().validate()
+        _finite_seq("position", self.position, 3)
+        _finite_seq("quaternion", self.quaternion, 4)
+        _finite("plate angles", self.plate_roll, self.plate_pitch)
+
+
+# --------------------------------------------------------------------------------------------- servo
+MAX_SETPOINT_TILT = math.radians(30.0)  # schema bound; the servo enforces its own (smaller) configured limit
+
+
+class PlateSetpoint(Message, frozen=True, tag="PlateSetpoint/1"):
+    """Desired plate orientation, world-frame roll (about x) and pitch (about y), rad, with rate feed-forward."""
+
+    roll: float
+    pitch: float
+    roll_rate: float = 0.0
+    pitch_rate: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        _finite("plate setpoint", self.roll, self.pitch, self.roll_rate, self.pitch_rate)
+        if abs(self.roll) > MAX_SETPOINT_TILT or abs(self.pitch) > MAX_SETPOINT_TILT:
+            raise MessageError(f"plate tilt out of range (roll {self.roll}, pitch {self.pitch})")
+        if abs(self.roll_rate) > 10.0 or abs(self.pitch_rate) > 10.0:
+            raise MessageError("plate tilt rate out of range")
+
+
+ServoMode = Literal["waiting", "tracking", "leveling", "level_hold"]
+
+
+class ServoStatus(Message, frozen=True, tag="ServoStatus/1"):
+    """The joint servo's state. ``mode`` is ``leveling``/``level_hold`` while its watchdog has taken over."""
+
+    mode: ServoMode
+    watchdog_tripped: bool
+    plate_roll: float           # commanded (after limits)
+    plate_pitch: float
+    setpoint_age: float         # s since the last valid setpoint (inf encoded as -1: never)
+    rejected: int               # malformed or out-of-range messages rejected so far
+    clamped: int                # setpoints clamped by the tilt / rate limits so far
+
+
+# --------------------------------------------------------------------------------------------- high level
+HighLevelPhase = Literal["acquiring", "planning", "tracking", "correcting", "settling", "done", "stopped", "coasting"]
+
+
+class BallEstimate(Message, frozen=True, tag="BallEstimate/1"):
+    """Filtered ball state in the plate frame (m, m/s), the raw vision position, and the odometry orientation."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    measured: list[float]        # raw triangulated x, y, z in the plate frame (empty when no measurement)
+    orientation: list[float]     # 3x3 row-major body -> plate, integrated from the rolling path
+    tracking: bool               # circle tracker locked on in both images
+
+    def validate(self) -> None:
+        super().validate()
+        _finite("estimate", self.x, self.y, self.vx, self.vy)
+        _finite_seq("orientation", self.orientation, 9)
+        _finite_seq("measured", self.measured)
+
+
+class HighLevelStatus(Message, frozen=True, tag="HighLevelStatus/1"):
+    """What the high level is doing, and where in its plan it is."""
+
+    phase: HighLevelPhase
+    segment: int                  # index of the path segment being tracked
+    progress: float               # 0..1 of the current maneuver's duration
+    reference: list[float]        # q_d x, y
+    tracking_error: float         # |q - q_d|, m
+    orientation_error: float      # d_r of the odometry against the goal, rad
+    rejected: int
+    done: bool
+    detail: str = ""
+
+
+MsgT = TypeVar("MsgT", bound=Message)
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    ClockTick, ClockAck, LifecycleState, JointState, JointCommand, StereoCalibrationMsg, StereoImagePair,
+    GroundTruth, PlateSetpoint, ServoStatus, BallEstimate, HighLevelStatus,
+)
+
+_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(schema: type[MsgT], payload: bytes | bytearray | memoryview) -> MsgT:
+    """Decode and validate ``payload`` as ``schema``; raise :class:`MessageError` with a one-line reason."""
+    dec = _decoders.get(schema)
+    if dec is None:
+        dec = _decoders[schema] = msgspec.msgpack.Decoder(schema)
+    try:
+        msg = dec.decode(payload)
+    except msgspec.DecodeError as exc:  # ValidationError is a DecodeError
+        raise MessageError(f"not a {schema.schema_name()}: {str(exc).splitlines()[0][:200]}") from None
+    msg.validate()
+    return msg
