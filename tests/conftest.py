@@ -1,0 +1,28 @@
+"""Shared fixtures: a real Zenoh router on a free loopback port."""
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_router(monkeypatch):
+    """A zenoh-python router in this process; yields its endpoint and points BusConfig.from_env() at it
+    (for this process and the subprocesses it starts)."""
+    from ballplate.bus import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    monkeypatch.setenv("BALLPLATE_ZENOH_CONNECT", endpoint)
+    try:
+        yield endpoint
+    finally:
+        router.close()
