@@ -1,0 +1,79 @@
+"""``ballplate plan --start X,Y --goal X,Y --goal-rotation R [--start-rotation R] [--mode paper|shortest]
+[--json]``: plan a reconfiguration path and print its waypoints.
+
+Rotations are nine comma-separated numbers, row-major, mapping the ball's body frame to the plate frame.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+
+def register(sub) -> None:
+    p = sub.add_parser("plan", help="plan a path that rolls the ball to a goal position and orientation")
+    p.add_argument("--start", required=True, metavar="X,Y", help="start position of the ball centre (m)")
+    p.add_argument("--goal", required=True, metavar="X,Y", help="goal position of the ball centre (m)")
+    p.add_argument("--goal-rotation", required=True, metavar="R", help="goal orientation: 9 numbers, row-major")
+    p.add_argument("--start-rotation", default=None, metavar="R", help="start orientation (default identity)")
+    p.add_argument("--mode", choices=("paper", "shortest"), default="paper")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _numbers(text: str, count: int, what: str) -> list[float]:
+    """``count`` finite comma-separated numbers, or a UserError saying what is wrong."""
+    from ballplate.cli import UserError
+
+    parts = [t.strip() for t in text.split(",")]
+    if len(parts) != count:
+        raise UserError(f"{what} needs {count} comma-separated numbers, got {len(parts)}: {text!r}")
+    try:
+        values = [float(t) for t in parts]
+    except ValueError:
+        raise UserError(f"{what} has a value that is not a number: {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise UserError(f"{what} must be finite numbers: {text!r}")
+    return values
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ballplate.cli import UserError
+    from ballplate_common.params import BallPlateParams
+    from ballplate_common.planner import PlanningError, plan
+    from ballplate_common.rotations import is_rotation
+
+    half = BallPlateParams().workspace_half
+    points = {}
+    for name in ("start", "goal"):
+        xy = _numbers(getattr(args, name), 2, f"--{name}")
+        if max(abs(xy[0]), abs(xy[1])) > half:
+            raise UserError(f"--{name} {xy[0]:g},{xy[1]:g} is off the plate: |x| and |y| must be <= {half:g} m")
+        points[name] = np.array(xy)
+    rotations = {}
+    for name, text in (("goal-rotation", args.goal_rotation), ("start-rotation", args.start_rotation)):
+        if text is None:
+            rotations[name] = np.eye(3)
+            continue
+        R = np.array(_numbers(text, 9, f"--{name}")).reshape(3, 3)
+        if not is_rotation(R, 1e-6):
+            raise UserError(f"--{name} is not a rotation matrix (R^T R = I and det R = 1 within 1e-6)")
+        rotations[name] = R
+    try:
+        result = plan(points["start"], points["goal"], rotations["goal-rotation"], rotations["start-rotation"], mode=args.mode)
+    except PlanningError as exc:
+        raise UserError(str(exc)) from None
+
+    if args.json:
+        print(json.dumps(result.to_dict()))
+        return 0
+    print(f"mode {result.mode}: {len(result.waypoints) - 1} segments, {result.length_m:.4f} m, "
+          f"{'inside' if result.inside_workspace else 'OUTSIDE'} the workspace (|x|, |y| <= {half:g} m)")
+    print(f"{'#':>3} {'x [m]':>10} {'y [m]':>10} {'segment [m]':>12}")
+    prev = None
+    for i, (x, y) in enumerate(result.waypoints):
+        seg = "" if prev is None else f"{math.hypot(x - prev[0], y - prev[1]):12.4f}"
+        print(f"{i:>3} {x:10.5f} {y:10.5f} {seg}")
+        prev = (x, y)
+    return 0
