@@ -70,4 +70,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # `python -m ballplate.cli`: run the importable module's main, so that `except UserError` catches the
+    # UserError the commands import from `ballplate.cli` (under -m this file is `__main__`, a second copy).
+    from ballplate.cli import main as _main
+
+    raise SystemExit(_main())
