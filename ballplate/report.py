@@ -1,0 +1,270 @@
+"""A run's metrics, from its records (``ground_truth.csv``, ``plan.json``) and its configuration -> ``report.json``.
+
+The report reads files only, so it can be recomputed for any run directory (``compute_metrics``). Records of a
+run that was stopped mid-write may end in a partial line: such lines are skipped, not fatal. ``end_time``
+truncates the records at the moment the run was decided to be over (high level done, or the duration cap),
+so the metrics do not depend on how quickly the launcher stopped the processes after that moment.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ballplate_common.params import DEFAULT_PARAMS, BallPlateParams
+from ballplate_common.rotations import geodesic_distance
+
+GROUND_TRUTH_COLUMNS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "plate_roll", "plate_pitch")
+Z_TOLERANCE = 0.005   # m: |z - rho| beyond this means the ball left the plate surface (jumped or fell)
+STEADY_WINDOW = 1.0   # s: steady-state error is the mean over the last second
+
+
+def read_csv(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
+    """Columns of a CSV with a header: numeric columns as float arrays (empty cells NaN), text columns (such
+    as a phase name) as string arrays. Rows with the wrong number of fields (a partial last line of an
+    interrupted run) and rows with a non-number in a ``required`` column are skipped. Missing ``required``
+    columns raise ValueError."""
+    path = Path(path)
+    required = list(required)
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(f"{path.name} is empty") from None
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise ValueError(f"{path.name} lacks columns {', '.join(missing)} (has {', '.join(header)})")
+        req_idx = [header.index(c) for c in required]
+        rows = []
+        for row in reader:
+            if len(row) != len(header):
+                continue
+            try:
+                for i in req_idx:
+                    float(row[i])
+            except ValueError:
+                continue
+            rows.append(row)
+    out: dict[str, np.ndarray] = {}
+    for i, name in enumerate(header):
+        vals = [r[i].strip() for r in rows]
+        try:
+            out[name] = np.array([float(v) if v else math.nan for v in vals], float)
+        except ValueError:
+            out[name] = np.array(vals, dtype=str)
+    return out
+
+
+def truncate(cols: dict[str, np.ndarray], end_time: float | None) -> dict[str, np.ndarray]:
+    if end_time is None or "t" not in cols:
+        return cols
+    keep = cols["t"] <= end_time + 1e-9
+    return {k: v[keep] for k, v in cols.items()}
+
+
+def point_polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance of each point (N, 2) to the polyline (M, 2) (to a single point when M == 1)."""
+    P = np.asarray(points, float).reshape(-1, 2)
+    L = np.asarray(polyline, float).reshape(-1, 2)
+    if len(L) == 1:
+        return np.linalg.norm(P - L[0], axis=1)
+    a, b = L[:-1], L[1:]                                    # (S, 2) segments
+    ab = b - a
+    len2 = np.einsum("ij,ij->i", ab, ab)
+    ap = P[:, None, :] - a[None, :, :]                       # (N, S, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(len2 > 0, np.einsum("nsj,sj->ns", ap, ab) / np.where(len2 > 0, len2, 1.0), 0.0)
+    s = np.clip(s, 0.0, 1.0)
+    closest = a[None] + s[..., None] * ab[None]
+    return np.min(np.linalg.norm(P[:, None, :] - closest, axis=2), axis=1)
+
+
+def max_path_deviation(points: np.ndarray, polylines: list[np.ndarray]) -> float:
+    """Largest distance of the ball from the nearest of the planned polylines (the plan and its corrections)."""
+    if not polylines or not len(points):
+        return math.nan
+    d = np.min(np.stack([point_polyline_distance(points, pl) for pl in polylines]), axis=0)
+    return float(np.max(d))
+
+
+def quaternion_matrix(q_wxyz: Iterable[float]) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+def orientation_error(q_wxyz: Iterable[float], goal_rotation: Iterable[float]) -> float:
+    """Geodesic d_r (rad) between a recorded quaternion (w, x, y, z) and a row-major goal rotation."""
+    return geodesic_distance(quaternion_matrix(q_wxyz), np.asarray(list(goal_rotation), float).reshape(3, 3))
+
+
+def overshoot(xy: np.ndarray, goal: Iterable[float]) -> float:
+    """How far (m) the ball went beyond the goal along the initial direction (first sample -> goal); >= 0."""
+    P = np.asarray(xy, float).reshape(-1, 2)
+    g = np.asarray(list(goal), float)
+    d = g - P[0]
+    n = float(np.linalg.norm(d))
+    if n == 0.0:
+        return 0.0
+    return max(0.0, float(np.max((P - g) @ (d / n))))
+
+
+def steady_state_error(t: np.ndarray, xy: np.ndarray, goal: Iterable[float], window: float = STEADY_WINDOW) -> float:
+    """Mean distance (m) to the goal over the last ``window`` seconds of the records."""
+    t = np.asarray(t, float)
+    if not len(t):
+        return math.nan
+    keep = t >= t[-1] - window
+    return float(np.mean(np.linalg.norm(np.asarray(xy, float)[keep] - np.asarray(list(goal), float), axis=1)))
+
+
+def on_plate(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: BallPlateParams = DEFAULT_PARAMS,
+             z_tol: float = Z_TOLERANCE) -> dict[str, Any]:
+    """Whether the ball's centre stayed over the plate (|x|, |y| <= half-width) and on its surface (z ~ rho)."""
+    max_xy = float(np.max(np.maximum(np.abs(x), np.abs(y)))) if len(x) else math.nan
+    max_dz = float(np.max(np.abs(np.asarray(z) - params.rho))) if len(z) else math.nan
+    ok = bool(len(x)) and max_xy <= params.plate_half and max_dz <= z_tol
+    first_off = None
+    if len(x) and not ok:
+        bad = (np.maximum(np.abs(x), np.abs(y)) > params.plate_half) | (np.abs(np.asarray(z) - params.rho) > z_tol)
+        first_off = int(np.argmax(bad))
+    return {"ball_on_plate": ok, "max_abs_xy": max_xy, "max_z_deviation": max_dz,
+            "inside_workspace": bool(len(x)) and max_xy <= params.workspace_half, "first_off_index": first_off}
+
+
+def load_plan_polylines(plan: dict[str, Any]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """plan.json -> (planned polyline start..goal, [correction polylines]), each an (N, 2) array.
+
+    Waypoints are the path's corner points; the start and goal are added when the list omits them.
+    A correction is either a list of points or a dict with ``waypoints`` (and optional ``start``)."""
+    start = np.asarray(plan.get("start", []), float).reshape(-1, 2)
+    goal = np.asarray(plan.get("goal", []), float).reshape(-1, 2)
+    wps = np.asarray(plan.get("waypoints", []), float).reshape(-1, 2)
+    pts = wps
+    if len(start) and (not len(pts) or np.linalg.norm(pts[0] - start[0]) > 1e-9):
+        pts = np.vstack([start, pts])
+    if len(goal) and (not len(pts) or np.linalg.norm(pts[-1] - goal[0]) > 1e-9):
+        pts = np.vstack([pts, goal])
+    corrections: list[np.ndarray] = []
+    for c in plan.get("corrections", []) or []:
+        if isinstance(c, dict):
+            cp = np.asarray(c.get("waypoints", []), float).reshape(-1, 2)
+            if c.get("start") is not None:
+                s = np.asarray(c["start"], float).reshape(1, 2)
+                if not len(cp) or np.linalg.norm(cp[0] - s[0]) > 1e-9:
+                    cp = np.vstack([s, cp])
+            if c.get("goal") is not None:
+                g = np.asarray(c["goal"], float).reshape(1, 2)
+                if not len(cp) or np.linalg.norm(cp[-1] - g[0]) > 1e-9:
+                    cp = np.vstack([cp, g])
+        else:
+            cp = np.asarray(c, float).reshape(-1, 2)
+        if len(cp):
+            corrections.append(cp)
+    return pts, corrections
+
+
+def load_json(path: str | Path) -> dict[str, Any]:
+    return json.loads(Path(path).read_text())
+
+
+def load_plan(run_dir: str | Path) -> dict[str, Any] | None:
+    """plan.json of a run, or None when there is none (yet) or it is half-written."""
+    try:
+        return load_json(Path(run_dir) / "plan.json")
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def compute_metrics(run_dir: str | Path, config: dict[str, Any], end_time: float | None = None,
+                    params: BallPlateParams = DEFAULT_PARAMS) -> dict[str, Any]:
+    """All metrics of one run. ``config`` is ``RunConfig.as_dict()`` (goal, goal_rotation, ...)."""
+    run_dir = Path(run_dir)
+    out: dict[str, Any] = {"notes": []}
+    gt_file = run_dir / "ground_truth.csv"
+    try:
+        gt = truncate(read_csv(gt_file, GROUND_TRUTH_COLUMNS), end_time)
+    except (FileNotFoundError, ValueError) as exc:
+        out["notes"].append(f"no ground truth: {exc}")
+        return out
+    n = len(gt["t"])
+    out["samples"] = n
+    if n == 0:
+        out["notes"].append("ground_truth.csv has no complete row")
+        return out
+    xy = np.column_stack([gt["x"], gt["y"]])
+    goal = np.asarray(config["goal"], float)
+    out["sim_time"] = [float(gt["t"][0]), float(gt["t"][-1])]
+    out["final_position"] = [float(xy[-1, 0]), float(xy[-1, 1])]
+    out["final_position_error"] = float(np.linalg.norm(xy[-1] - goal))
+    q_last = [gt[c][-1] for c in ("qw", "qx", "qy", "qz")]
+    if config.get("goal_rotation") is not None:
+        out["final_orientation_error"] = orientation_error(q_last, config["goal_rotation"])
+    out.update(on_plate(gt["x"], gt["y"], gt["z"], params))
+    if out["first_off_index"] is not None:
+        out["left_plate_at"] = float(gt["t"][out["first_off_index"]])
+    del out["first_off_index"]
+    plan = load_plan(run_dir) if config.get("goal_rotation") is not None else None   # regulation: no plan
+    if plan is not None:
+        main, corrections = load_plan_polylines(plan)
+        out["plan"] = {"waypoints": main.tolist(), "corrections": len(corrections),
+                       "length_m": float(np.sum(np.linalg.norm(np.diff(main, axis=0), axis=1))) if len(main) > 1
+                       else 0.0}
+        out["max_path_deviation"] = max_path_deviation(xy, [main, *corrections])
+    elif config.get("goal_rotation") is not None:
+        out["notes"].append("no plan.json: path deviation not computed")
+    if config.get("goal_rotation") is None:
+        out["overshoot"] = overshoot(xy, goal)
+        out["steady_state_error"] = steady_state_error(gt["t"], xy, goal)
+    return out
+
+
+def _json_safe(v: Any) -> Any:
+    """NaN/inf -> None, numpy -> Python, recursively (report.json stays strict JSON)."""
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _json_safe(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def write_report(run_dir: str | Path, config: dict[str, Any], *, status: str, end_reason: str,
+                 end_time: float | None = None, counters: dict[str, Any] | None = None,
+                 events: list[dict[str, Any]] | None = None, processes: dict[str, Any] | None = None,
+                 extra: dict[str, Any] | None = None, paper: dict[str, float] | None = None) -> dict[str, Any]:
+    """Metrics + the run's configuration, counters and events -> ``<run_dir>/report.json``; returns the dict."""
+    run_dir = Path(run_dir)
+    report: dict[str, Any] = {
+        "status": status,
+        "end_reason": end_reason,
+        "end_time": end_time,
+        "config": config,
+        "metrics": compute_metrics(run_dir, config, end_time),
+        "rejections": counters or {},
+        "faults": config.get("faults", []),
+        "events": events or [],
+        "processes": processes or {},
+    }
+    if paper:
+        report["paper"] = paper
+    if extra:
+        report.update(extra)
+    report = _json_safe(report)
+    tmp = run_dir / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    tmp.replace(run_dir / "report.json")
+    return report

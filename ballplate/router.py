@@ -1,0 +1,66 @@
+"""``ballplate service router``: a standalone Zenoh router (zenoh-python in router mode; there is no zenohd on
+PyPI or in Debian), for deployments where the router is its own process or container. ``ballplate run``
+opens its router in-process instead (:func:`ballplate.launcher.Stack`)."""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from .bus import DEFAULT_ENDPOINT, open_router, setup_logging, stop_on_signals
+
+log = logging.getLogger("ballplate.router")
+
+
+class ConfigError(ValueError):
+    """A router config that does not describe a valid configuration (``ballplate service`` prints one line)."""
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """``listen``: endpoints to listen on. ``zenoh_config``: a JSON5 zenoh config file (access control,
+    TLS, user/password auth); ``listen`` is applied on top of it when given."""
+
+    listen: list[str] = field(default_factory=lambda: ["tcp/0.0.0.0:7447"])
+    zenoh_config: str | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RouterConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"router config: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        listen = d.get("listen", ["tcp/0.0.0.0:7447"])
+        if not isinstance(listen, list) or not all(isinstance(e, str) and "/" in e for e in listen):
+            raise ConfigError(f"router config: listen must be a list of endpoints like {DEFAULT_ENDPOINT!r}")
+        zc = d.get("zenoh_config")
+        if zc is not None and not isinstance(zc, str):
+            raise ConfigError("router config: zenoh_config must be a path")
+        return cls(listen=list(listen), zenoh_config=zc)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RouterConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def main(config: str | Path | dict[str, Any] | RouterConfig) -> int:
+    """Open the router, serve until SIGINT/SIGTERM, close it. ``config``: a JSON file, a dict or a RouterConfig."""
+    setup_logging("router")
+    if isinstance(config, RouterConfig):
+        cfg = config
+    elif isinstance(config, dict):
+        cfg = RouterConfig.from_dict(config)
+    else:
+        cfg = RouterConfig.load(config)
+    stop = stop_on_signals()
+    session = open_router(cfg.listen, cfg.zenoh_config)
+    log.info("router listening on %s", ", ".join(cfg.listen) or "(config file endpoints)")
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+        log.info("router closed")
+    return 0

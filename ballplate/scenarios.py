@@ -1,0 +1,348 @@
+"""The paper's experiments (Sec. VI) as data, and the run configuration the launcher turns into process configs.
+
+A :class:`Scenario` holds what the paper fixes (start, goal, goal orientation, gains, how long it runs);
+a :class:`RunConfig` adds what the user picks for one run (controller, planner, driver, clock, seed, ...)
+and produces each process's JSON config (:meth:`RunConfig.process_configs`).
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from ballplate_common.params import DEFAULT_PARAMS
+
+Controller = Literal["ipbc", "pid"]
+Planner = Literal["paper", "shortest"]
+Driver = Literal["pybullet", "kinematic"]
+Clock = Literal["lockstep", "realtime"]
+
+CONTROLLERS: tuple[str, ...] = ("ipbc", "pid")
+PLANNERS: tuple[str, ...] = ("paper", "shortest")
+DRIVERS: tuple[str, ...] = ("pybullet", "kinematic")
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+SERVICES: tuple[str, ...] = ("robot", "servo", "high-level")
+
+IDENTITY: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+DEFAULT_CAP = 120.0   # s of simulated time a re-orientation run may take before the launcher ends it
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario value (the CLI turns it into a one-line user error)."""
+
+
+@dataclass(frozen=True)
+class IPBCGains:
+    """Gains of the integral passivity-based controller, eq. (12)-(15)."""
+
+    kp: float
+    kd: float
+    ki: float
+    kdi: float
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """Gains k_p', k_d', k_i' of the classical PID of Sec. VI-A."""
+
+    kp: float
+    kd: float
+    ki: float
+
+
+def columns(*cols: tuple[float, float, float]) -> tuple[float, ...]:
+    """Row-major 9-tuple of the matrix whose columns are ``cols`` (the paper writes R_d by columns)."""
+    return tuple(float(v) for v in np.column_stack(cols).ravel())
+
+
+E1, E3 = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+NEG_E1, NEG_E2, NEG_E3 = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
+
+TEST_GAINS = IPBCGains(kp=1.9, kd=0.6, ki=0.6, kdi=0.1)          # Sec. VI-B, both tests
+REGULATION_IPBC = IPBCGains(kp=1.1, kd=0.6, ki=1.2, kdi=0.2)      # Sec. VI-A
+REGULATION_PID = PIDGains(kp=5.4, kd=1.8, ki=1.7)                 # Sec. VI-A
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment. ``goal_rotation`` is body -> plate, row-major; None means position only (no
+    re-orientation, no planner). ``fixed_duration``: the run lasts exactly this long (simulated s) instead of
+    ending when the high level reports done. ``paper`` holds the published results to compare against."""
+
+    name: str
+    title: str
+    start: dict[str, tuple[float, float]]        # per controller: the paper used different starts
+    goal: tuple[float, float]
+    goal_rotation: tuple[float, ...] | None
+    ipbc: IPBCGains
+    pid: PIDGains
+    fixed_duration: float | None = None
+    initial_rotation: tuple[float, ...] = IDENTITY
+    paper: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def reorients(self) -> bool:
+        return self.goal_rotation is not None
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "paper-test-1": Scenario(
+        name="paper-test-1",
+        title="Test 1: position and orientation reconfiguration (paper Sec. VI-B.1)",
+        start={"ipbc": (0.08015, -0.04703), "pid": (0.08015, -0.04703)},
+        goal=(0.08, -0.08),
+        goal_rotation=columns(E1, E3, NEG_E2),
+        ipbc=TEST_GAINS,
+        pid=REGULATION_PID,     # the paper gives PID gains only for regulation
+        paper={"orientation_error": 0.34, "max_tracking_error": 0.025},
+    ),
+    "paper-test-2": Scenario(
+        name="paper-test-2",
+        title="Test 2: position and orientation reconfiguration (paper Sec. VI-B.2)",
+        start={"ipbc": (-0.07989, 0.002352), "pid": (-0.07989, 0.002352)},
+        goal=(0.08, 0.12),
+        goal_rotation=columns(NEG_E1, NEG_E3, NEG_E2),
+        ipbc=TEST_GAINS,
+        pid=REGULATION_PID,
+        paper={"orientation_error": 0.1, "max_tracking_error": 0.025},
+    ),
+    "regulation": Scenario(
+        name="regulation",
+        title="Comparative regulation to the plate centre, IPBC vs PID (paper Sec. VI-A)",
+        start={"ipbc": (-0.09906, -0.06283), "pid": (-0.09762, -0.05354)},
+        goal=(0.0, 0.0),
+        goal_rotation=None,
+        ipbc=REGULATION_IPBC,
+        pid=REGULATION_PID,
+        fixed_duration=10.0,
+    ),
+    "custom": Scenario(
+        name="custom",
+        title="Custom start, goal and goal orientation",
+        start={},
+        goal=(0.0, 0.0),
+        goal_rotation=IDENTITY,
+        ipbc=TEST_GAINS,
+        pid=REGULATION_PID,
+    ),
+}
+
+
+# ------------------------------------------------------------------------------------------- parsing
+def parse_point(text: str, what: str) -> tuple[float, float]:
+    """``"X,Y"`` -> (x, y), inside the plate's workspace square."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        x, y = (float(p) for p in parts)
+    except ValueError:
+        raise ScenarioError(f"{what} must be two numbers X,Y (got {text!r})") from None
+    check_point((x, y), what)
+    return (x, y)
+
+
+def check_point(p: tuple[float, float], what: str) -> None:
+    half = DEFAULT_PARAMS.workspace_half
+    if not all(math.isfinite(v) for v in p):
+        raise ScenarioError(f"{what} is not finite ({p[0]}, {p[1]})")
+    if abs(p[0]) > half or abs(p[1]) > half:
+        raise ScenarioError(f"{what} ({p[0]}, {p[1]}) is off the plate: |x|, |y| must be <= {half:.3f} m")
+
+
+def parse_rotation(text: str) -> tuple[float, ...]:
+    """Nine numbers, row-major (comma or space separated), that must form a rotation within 1e-6."""
+    parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ScenarioError(f"--goal-rotation must be nine numbers (got {text!r})") from None
+    if len(vals) != 9:
+        raise ScenarioError(f"--goal-rotation must be nine numbers, row-major (got {len(vals)})")
+    check_rotation(vals)
+    return vals
+
+
+def check_rotation(vals: tuple[float, ...], tol: float = 1e-6) -> None:
+    R = np.asarray(vals, float).reshape(3, 3)
+    if not np.all(np.isfinite(R)):
+        raise ScenarioError("--goal-rotation has non-finite entries")
+    orth = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if orth > tol or abs(det - 1.0) > tol:
+        raise ScenarioError(f"--goal-rotation is not a rotation (|R^T R - I| = {orth:.2g}, det = {det:.6g})")
+
+
+FAULT_RE = re.compile(r"^(?P<kind>[a-z][a-z0-9_-]*)(?:@(?P<at>[0-9.eE+-]+))?(?::(?P<params>.+))?$")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """``KIND[@T][:key=value[,key=value...]]``, e.g. ``kill-servo@5`` or ``drop-images@2:rate=0.1``.
+    Stored with the run (and in the report); injection is done by the fault module."""
+
+    kind: str
+    at: float | None = None
+    params: dict[str, float | str] = field(default_factory=dict)
+    spec: str = ""
+
+    @classmethod
+    def parse(cls, text: str) -> "FaultSpec":
+        m = FAULT_RE.match(text.strip())
+        if not m:
+            raise ScenarioError(f"--fault {text!r}: expected KIND[@T][:key=value,...]")
+        at = None
+        if m["at"] is not None:
+            try:
+                at = float(m["at"])
+            except ValueError:
+                raise ScenarioError(f"--fault {text!r}: time {m['at']!r} is not a number") from None
+            if not math.isfinite(at) or at < 0:
+                raise ScenarioError(f"--fault {text!r}: time must be >= 0")
+        params: dict[str, float | str] = {}
+        for item in (m["params"] or "").split(",") if m["params"] else []:
+            k, sep, v = item.partition("=")
+            if not sep or not k.strip():
+                raise ScenarioError(f"--fault {text!r}: parameter {item!r} is not key=value")
+            try:
+                params[k.strip()] = float(v)
+            except ValueError:
+                params[k.strip()] = v.strip()
+        return cls(kind=m["kind"], at=at, params=params, spec=text.strip())
+
+
+# ------------------------------------------------------------------------------------------- run config
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run is made of; JSON-serialisable (``as_dict``), written to <run_dir>/run.json."""
+
+    scenario: str
+    controller: Controller
+    planner: Planner | None             # None: no planning (regulation)
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    goal_rotation: tuple[float, ...] | None
+    initial_rotation: tuple[float, ...]
+    gains: dict[str, float]
+    driver: Driver = "pybullet"
+    clock: Clock = "lockstep"
+    seed: int = 0
+    duration: float = DEFAULT_CAP       # cap on simulated time (regulation: its fixed length)
+    end_on_done: bool = True            # end when the high level reports done (False: run the whole duration)
+    out_dir: str = ""
+    faults: tuple[FaultSpec, ...] = ()
+
+    @classmethod
+    def build(cls, scenario: str, *, controller: str = "ipbc", planner: str | None = None,
+              start: tuple[float, float] | None = None, goal: tuple[float, float] | None = None,
+              goal_rotation: tuple[float, ...] | None = None, driver: str = "pybullet",
+              clock: str = "lockstep", seed: int = 0, duration: float | None = None, out_dir: str = "",
+              faults: tuple[FaultSpec, ...] | list[FaultSpec] = ()) -> "RunConfig":
+        """The scenario's values, with the user's choices on top; raise ScenarioError on a bad combination."""
+        if scenario not in SCENARIOS:
+            raise ScenarioError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
+        for value, allowed, what in ((controller, CONTROLLERS, "controller"), (driver, DRIVERS, "driver"),
+                                     (clock, CLOCKS, "clock")):
+            if value not in allowed:
+                raise ScenarioError(f"unknown {what} {value!r} (choose from {', '.join(allowed)})")
+        if planner is not None and planner not in PLANNERS:
+            raise ScenarioError(f"unknown planner {planner!r} (choose from {', '.join(PLANNERS)})")
+        sc = SCENARIOS[scenario]
+        if scenario == "custom":
+            missing = [o for o, v in (("--start", start), ("--goal", goal), ("--goal-rotation", goal_rotation))
+                       if v is None]
+            if missing:
+                raise ScenarioError(f"--scenario custom needs {', '.join(missing)}")
+        if not sc.reorients:
+            if goal_rotation is not None:
+                raise ScenarioError(f"--scenario {scenario} does not re-orient the ball: no --goal-rotation")
+            if planner is not None:
+                raise ScenarioError(f"--scenario {scenario} does not plan a path: no --planner")
+        if start is not None:
+            check_point(start, "--start")
+        if goal is not None:
+            check_point(goal, "--goal")
+        if goal_rotation is not None:
+            check_rotation(goal_rotation)
+        if duration is not None and not (math.isfinite(duration) and duration > 0):
+            raise ScenarioError(f"--duration must be a positive number of seconds (got {duration})")
+        if seed < 0:
+            raise ScenarioError(f"--seed must be >= 0 (got {seed})")
+        g = asdict(sc.ipbc if controller == "ipbc" else sc.pid)
+        q0 = start if start is not None else sc.start[controller]
+        qd = goal if goal is not None else sc.goal
+        if math.dist(q0, qd) < 1e-9 and not sc.reorients:
+            raise ScenarioError("--start and --goal are the same point")
+        return cls(
+            scenario=scenario, controller=controller,  # type: ignore[arg-type]
+            planner=(planner or "paper") if sc.reorients else None,  # type: ignore[arg-type]
+            start=q0, goal=qd,
+            goal_rotation=(goal_rotation if goal_rotation is not None else sc.goal_rotation),
+            initial_rotation=sc.initial_rotation, gains=g,
+            driver=driver, clock=clock, seed=seed,  # type: ignore[arg-type]
+            duration=float(duration if duration is not None else (sc.fixed_duration or DEFAULT_CAP)),
+            end_on_done=sc.fixed_duration is None,
+            out_dir=out_dir, faults=tuple(faults),
+        )
+
+    @property
+    def reorients(self) -> bool:
+        return self.goal_rotation is not None
+
+    def with_(self, **changes: Any) -> "RunConfig":
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["start"], d["goal"] = list(self.start), list(self.goal)
+        d["goal_rotation"] = list(self.goal_rotation) if self.goal_rotation is not None else None
+        d["initial_rotation"] = list(self.initial_rotation)
+        d["faults"] = [asdict(f) for f in self.faults]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
+        d = dict(d)
+        d["start"], d["goal"] = tuple(d["start"]), tuple(d["goal"])
+        if d.get("goal_rotation") is not None:
+            d["goal_rotation"] = tuple(d["goal_rotation"])
+        d["initial_rotation"] = tuple(d.get("initial_rotation", IDENTITY))
+        d["faults"] = tuple(FaultSpec(**f) for f in d.get("faults", ()))
+        return cls(**d)
+
+    # ----------------------------------------------------------------- process configs
+    def process_configs(self, run_dir: str) -> dict[str, dict[str, Any]]:
+        """Each process's config dict (what ``<Config>.from_dict`` of that process accepts)."""
+        return {
+            "robot": self.robot_config(run_dir),
+            "servo": self.servo_config(run_dir),
+            "high-level": self.highlevel_config(run_dir),
+        }
+
+    def robot_config(self, run_dir: str) -> dict[str, Any]:
+        return {
+            "driver": self.driver,
+            "clock": self.clock,
+            "seed": self.seed,
+            "out_dir": run_dir,
+            "ball_start": list(self.start),
+            "ball_orientation": list(self.initial_rotation),
+            "required_participants": ["servo", "high-level"] if self.clock == "lockstep" else [],
+        }
+
+    def servo_config(self, run_dir: str) -> dict[str, Any]:
+        return {"clock": self.clock}
+
+    def highlevel_config(self, run_dir: str) -> dict[str, Any]:
+        return {
+            "clock": self.clock,
+            "run_dir": run_dir,
+            "controller": self.controller,
+            "gains": dict(self.gains),
+            "planner": self.planner,
+            "goal": list(self.goal),
+            "goal_rotation": list(self.goal_rotation) if self.goal_rotation is not None else None,
+            "initial_rotation": list(self.initial_rotation),
+            "seed": self.seed,
+        }

@@ -1,0 +1,346 @@
+"""The launcher: argument validation, start-up failures, the end of a run, Ctrl-C, the standalone router.
+
+Most tests run the launcher against stand-in services (``FAKE``: real bus nodes in real processes that publish
+what the robot and the high level publish); the last one runs the real stack and is skipped until it exists.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from ballplate import cli
+from ballplate.bus import BusConfig, Node
+from ballplate.launcher import ChildSpec, Launcher, Progress
+from ballplate.scenarios import RunConfig
+from tests.conftest import free_port
+
+FAKE = textwrap.dedent('''
+    """Stand-in service: behaves like the robot / high level / servo as far as the launcher can tell."""
+    import json, sys, time
+    from pathlib import Path
+    from ballplate.bus import BusConfig, Node, stop_on_signals
+    from ballplate_common import keys, messages as m
+
+    role, cfg = sys.argv[1], json.loads(Path(sys.argv[2]).read_text())
+    if cfg.get("fail"):
+        print(f"{role}: failing on purpose: {cfg['fail']}", flush=True)
+        sys.exit(3)
+    stop = stop_on_signals()
+    node = Node(role, BusConfig.from_env()).open()
+    run_dir = Path(cfg["run_dir"])
+    print(f"{role} up", flush=True)
+    try:
+        if role == "robot":
+            gt, img = node.publisher(keys.GROUND_TRUTH), node.publisher(keys.STEREO_IMAGES)
+            with (run_dir / "ground_truth.csv").open("w") as f:
+                f.write("t,x,y,z,qw,qx,qy,qz,plate_roll,plate_pitch\\n")
+                k = 0
+                while not stop.is_set():
+                    t = k * 0.005
+                    x = 0.08
+                    y = -0.047 - (0.1 * t if cfg.get("roll_off") else 0.033 * min(t / 2.0, 1.0))
+                    f.write(f"{t},{x},{y},0.035,1,0,0,0,0.01,0.02\\n")
+                    gt.put(m.GroundTruth(stamp=t, seq=k, position=[x, y, 0.035], quaternion=[1, 0, 0, 0],
+                                         plate_roll=0.01, plate_pitch=0.02))
+                    if k % 4 == 0:
+                        img.put(m.StereoImagePair(stamp=t, seq=k, width=64, height=48,
+                                                  left=bytes(64 * 48), right=bytes(64 * 48)))
+                    k += 1
+                    time.sleep(0.002)
+        elif role == "high-level":
+            st = node.publisher(keys.HIGHLEVEL_STATUS)
+            (run_dir / "plan.json").write_text(json.dumps(
+                {"start": [0.08, -0.047], "goal": [0.08, -0.08], "waypoints": [[0.08, -0.047], [0.08, -0.08]]}))
+            k = 0
+            while not stop.is_set():
+                done = cfg.get("done_after_statuses") is not None and k >= cfg["done_after_statuses"]
+                st.put(m.HighLevelStatus(stamp=0.02 * k, seq=k, phase="done" if done else "tracking", segment=0,
+                                         progress=0.5, reference=[0.08, -0.06], tracking_error=0.004,
+                                         orientation_error=0.2, rejected=4, done=done))
+                k += 1
+                time.sleep(0.02)
+        else:
+            while not stop.wait(0.1):
+                pass
+    finally:
+        node.close()
+        print(f"{role} stopped", flush=True)
+''')
+
+
+@pytest.fixture
+def fake(tmp_path) -> Path:
+    p = tmp_path / "fake_service.py"
+    p.write_text(FAKE)
+    return p
+
+
+def fake_children(fake: Path, run_dir: Path, **per_role: dict) -> list[ChildSpec]:
+    return [ChildSpec(role, {"run_dir": str(run_dir), **per_role.get(role.replace("-", "_"), {})},
+                      argv=[sys.executable, str(fake), role, str(run_dir / "config" / f"{role}.json")])
+            for role in ("robot", "servo", "high-level")]
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def verify_rrd(path: Path) -> None:
+    proc = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+# ------------------------------------------------------------------------------------------- arguments
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--scenario", "custom", "--goal", "0,0"], "needs --start, --goal-rotation"),
+    (["run", "--goal-rotation", "1,0,0,0,1,0,0,0,1.1"], "not a rotation"),
+    (["run", "--goal-rotation", "1,0,0"], "nine numbers"),
+    (["run", "--start", "0.3,0"], "off the plate"),
+    (["run", "--start", "abc"], "two numbers"),
+    (["run", "--duration", "0"], "positive"),
+    (["run", "--scenario", "regulation", "--planner", "paper"], "does not plan"),
+    (["run", "--fault", "Bad Spec"], "KIND[@T]"),
+    (["run", "--scenario", "nope"], "invalid choice"),
+    (["run", "--clock", "fast"], "invalid choice"),
+    (["run", "--seed", "x"], "invalid int"),
+    (["up", "--clock", "lockstep"], "unrecognized arguments"),
+    (["demo", "--driver", "mujoco"], "invalid choice"),
+])
+def test_bad_arguments_exit_2_with_one_line(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = cli.main(argv)
+    except SystemExit as exc:            # argparse's own errors
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert message in err
+    assert not (tmp_path / "runs").exists()   # nothing was started
+
+
+def test_an_old_run_directory_is_refused(tmp_path, capsys):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "checkpoint.json").write_text("{}")
+    for cmd in ("run", "demo"):
+        assert cli.main([cmd, "--out", str(tmp_path / "old")]) == 2
+        assert "already exists" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "old").iterdir()) == ["checkpoint.json"]
+
+
+def test_bad_argument_from_the_installed_command_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ballplate.cli", "run", "--start", "-0.5,0"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "ballplate run: error: --start (-0.5, 0.0) is off the plate: |x|, |y| must be <= 0.165 m"]
+
+
+# ------------------------------------------------------------------------------------------- progress
+def test_progress_plain_lines_and_tty_line():
+    plain = io.StringIO()
+    p = Progress(plain, tty=False, interval=1e9, min_gap=0.0)
+    for text, key in (("a 1", "acquiring"), ("a 2", "acquiring"), ("t 1", "tracking"), ("t 2", "tracking")):
+        p.show(text, key)
+    p.finish()
+    assert plain.getvalue() == "a 1\nt 1\n"          # one line per phase change on a pipe
+    tty = io.StringIO()
+    p = Progress(tty, tty=True)
+    p.show("first", "x")
+    p.show("second", "y")
+    p.finish()
+    assert tty.getvalue() == "\r\x1b[Kfirst\r\x1b[Ksecond\n"   # one line rewritten in place
+
+
+# ------------------------------------------------------------------------------------------- with stand-ins
+def test_run_ends_when_the_high_level_is_done(fake, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = RunConfig.build("paper-test-1", out_dir=str(run_dir))
+    out = io.StringIO()
+    res = Launcher(cfg, progress=out, children=fake_children(fake, run_dir, high_level={"done_after_statuses": 40}),
+                   tty=False).run()
+    assert res.exit_code == 0 and res.status == "completed", res.error
+    assert res.end_reason.startswith("high level done")
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["status"] == "completed" and rep["end_time"] == pytest.approx(0.8)
+    assert rep["config"]["scenario"] == "paper-test-1"
+    assert rep["metrics"]["max_path_deviation"] == pytest.approx(0.0, abs=1e-9)   # the fake rolls on the plan
+    assert rep["rejections"]["high-level"]["rejected"] == 4
+    assert {p: rep["processes"][p]["returncode"] for p in rep["processes"]} == {"robot": 0, "servo": 0,
+                                                                               "high-level": 0}
+    assert [e["kind"] for e in rep["events"]] == ["phase", "phase", "done"]
+    assert "tracking" in out.getvalue()
+    for name in ("robot", "servo", "high-level"):
+        assert f"{name} stopped" in (run_dir / "logs" / f"{name}.log").read_text()
+        assert json.loads((run_dir / "config" / f"{name}.json").read_text())["run_dir"] == str(run_dir)
+    assert {p.name for p in res.figures} == {"fig6_path.png", "fig8_errors.png"}
+    verify_rrd(run_dir / "recording.rrd")
+    assert rep["recording"]["logged"]["ground_truth"] > 0 and rep["recording"]["logged"]["stereo_images"] > 0
+    assert rep["recording"]["logged"]["plan"] >= 1
+
+
+def test_the_ball_leaving_the_plate_ends_the_run(fake, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = RunConfig.build("paper-test-1", out_dir=str(run_dir))
+    res = Launcher(cfg, progress=io.StringIO(), children=fake_children(fake, run_dir, robot={"roll_off": True})).run()
+    assert res.exit_code == 1 and res.status == "failed"
+    assert res.end_reason.startswith("the ball left the plate at t=1.5")     # y = -0.047 - 0.1 t passes -0.2
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["metrics"]["ball_on_plate"] is False
+    assert rep["metrics"]["sim_time"][1] == pytest.approx(rep["end_time"])  # the records end where it fell
+    assert "ball_off_plate" in [e["kind"] for e in rep["events"]]
+
+
+def test_a_failing_process_is_named_with_its_log(fake, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = RunConfig.build("regulation", out_dir=str(run_dir))
+    children = fake_children(fake, run_dir, servo={"fail": "no joint limits"})
+    res = Launcher(cfg, progress=io.StringIO(), children=children).run()
+    assert res.exit_code == 1 and res.status == "failed"
+    assert res.error.startswith("servo: exited during start-up (exit status 3)")
+    assert "servo: failing on purpose: no joint limits" in res.error       # the tail of its log
+    assert str(run_dir / "logs" / "servo.log") in res.error
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["status"] == "failed" and rep["processes"]["servo"]["returncode"] == 3
+    assert all(p["returncode"] is not None for p in rep["processes"].values())   # the others were stopped
+
+
+def test_a_real_service_with_a_bad_config_is_reported(fake, tmp_path):
+    """The real ``ballplate service servo`` refuses an unknown config key; the launcher names it and its log."""
+    pytest.importorskip("services.servo.service")
+    run_dir = tmp_path / "run"
+    cfg = RunConfig.build("regulation", out_dir=str(run_dir))
+    children = [c for c in fake_children(fake, run_dir) if c.name != "servo"]
+    children.append(ChildSpec("servo", {**cfg.servo_config(str(run_dir)), "no_such_key": 1}))   # default argv
+    res = Launcher(cfg, progress=io.StringIO(), children=children).run()
+    assert res.exit_code == 1
+    assert res.error.startswith("servo: exited during start-up (exit status 2)")
+    assert "no_such_key" in res.error
+
+
+LAUNCH_WITH_FAKES = textwrap.dedent('''
+    import sys
+    from pathlib import Path
+    from ballplate.launcher import ChildSpec, Launcher
+    from ballplate.scenarios import RunConfig
+    fake, run_dir = sys.argv[1], Path(sys.argv[2])
+    cfg = RunConfig.build("paper-test-1", out_dir=str(run_dir))
+    children = [ChildSpec(r, {"run_dir": str(run_dir)}, argv=[sys.executable, fake, r, str(run_dir / "config" / f"{r}.json")])
+                for r in ("robot", "servo", "high-level")]
+    sys.exit(Launcher(cfg, tty=False, children=children).run().exit_code)
+''')
+
+
+def wait_for_text(path: Path, text: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        assert proc.poll() is None, f"launcher exited early: {path.read_text(errors='replace') if path.exists() else ''}"
+        time.sleep(0.1)
+    pytest.fail(f"{text!r} never appeared in {path}")
+
+
+def check_interrupted_records(run_dir: Path) -> dict:
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["status"] == "interrupted" and rep["end_reason"] == "SIGINT"
+    for name, p in rep["processes"].items():
+        assert p["returncode"] is not None, name
+        assert not pid_alive(p["pid"]), name
+    lines = (run_dir / "ground_truth.csv").read_text().splitlines()
+    assert lines[0] == "t,x,y,z,qw,qx,qy,qz,plate_roll,plate_pitch" and len(lines) > 10
+    assert (run_dir / "ground_truth.csv").read_text().endswith("\n")          # closed, not cut mid-line
+    assert rep["metrics"]["samples"] == len(lines) - 1
+    verify_rrd(run_dir / "recording.rrd")
+    return rep
+
+
+def test_sigint_mid_run_leaves_complete_records(fake, tmp_path):
+    run_dir = tmp_path / "run"
+    script = tmp_path / "launch.py"
+    script.write_text(LAUNCH_WITH_FAKES)
+    err = tmp_path / "stderr.txt"
+    with err.open("w") as ferr:
+        proc = subprocess.Popen([sys.executable, str(script), str(fake), str(run_dir)], stdout=subprocess.DEVNULL,
+                                stderr=ferr, cwd=Path(__file__).parents[1])
+        try:
+            wait_for_text(err, "tracking", proc)
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert code == 130, err.read_text()
+    assert "completing the records" in err.read_text()
+    rep = check_interrupted_records(run_dir)
+    assert rep["processes"]["robot"]["stopped_with"] == "SIGTERM"
+    assert {p["returncode"] for p in rep["processes"].values()} == {0}      # all stopped cleanly by SIGTERM
+
+
+# ------------------------------------------------------------------------------------------- the router service
+def test_router_service_serves_until_sigterm(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp_path / "router.json"
+    conf.write_text(json.dumps({"listen": [endpoint]}))
+    log = (tmp_path / "router.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "ballplate.cli", "service", "router", "--config", str(conf)],
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        a = Node("a", BusConfig(connect=[endpoint])).open(timeout=60)
+        b = Node("b", BusConfig(connect=[endpoint])).open(timeout=60)
+        try:
+            deadline = time.monotonic() + 30
+            while "b" not in a.alive_nodes() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert {"a", "b"} <= a.alive_nodes()           # the two clients meet through the router
+        finally:
+            a.close()
+            b.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"listen": [endpoint], "port": 1}))
+    res = subprocess.run([sys.executable, "-m", "ballplate.cli", "service", "router", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "unknown keys port" in res.stderr
+
+
+# ------------------------------------------------------------------------------------------- the real stack
+@pytest.mark.e2e
+def test_sigint_to_ballplate_run_leaves_complete_records(tmp_path):
+    """Ctrl-C in the middle of a real run (kinematic driver, lockstep): every record is complete."""
+    pytest.importorskip("hil_sim.robot_process")
+    pytest.importorskip("services.highlevel.service")
+    run_dir = tmp_path / "run"
+    err = tmp_path / "stderr.txt"
+    with err.open("w") as ferr:
+        proc = subprocess.Popen([sys.executable, "-m", "ballplate.cli", "run", "--scenario", "paper-test-1",
+                                 "--driver", "kinematic", "--out", str(run_dir)],
+                                stdout=subprocess.DEVNULL, stderr=ferr)
+        try:
+            wait_for_text(err, "tracking", proc, timeout=600)
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(timeout=180)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert code == 130, err.read_text()
+    rep = check_interrupted_records(run_dir)
+    assert (run_dir / "plan.json").exists() and (run_dir / "estimates.csv").exists()
+    assert rep["metrics"]["ball_on_plate"] is True

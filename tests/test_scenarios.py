@@ -1,0 +1,115 @@
+"""The scenarios carry the paper's numbers (Sec. VI), and RunConfig validates what the user adds."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ballplate.scenarios import SCENARIOS, FaultSpec, RunConfig, ScenarioError, parse_point, parse_rotation
+from ballplate_common.rotations import geodesic_distance, integrate_path
+
+
+def R(sc: str) -> np.ndarray:
+    return np.asarray(SCENARIOS[sc].goal_rotation, float).reshape(3, 3)
+
+
+def test_test1_is_the_papers():
+    sc = SCENARIOS["paper-test-1"]
+    assert sc.start["ipbc"] == (0.08015, -0.04703)
+    assert sc.goal == (0.08, -0.08)
+    # R_d = [e1 e3 -e2], written by columns
+    assert np.array_equal(R("paper-test-1")[:, 0], [1, 0, 0])
+    assert np.array_equal(R("paper-test-1")[:, 1], [0, 0, 1])
+    assert np.array_equal(R("paper-test-1")[:, 2], [0, -1, 0])
+    assert (sc.ipbc.kp, sc.ipbc.kd, sc.ipbc.ki, sc.ipbc.kdi) == (1.9, 0.6, 0.6, 0.1)
+    assert sc.initial_rotation == (1, 0, 0, 0, 1, 0, 0, 0, 1)
+    assert sc.fixed_duration is None
+    assert sc.paper["orientation_error"] == 0.34
+
+
+def test_test2_is_the_papers():
+    sc = SCENARIOS["paper-test-2"]
+    assert sc.start["ipbc"] == (-0.07989, 0.002352)
+    assert sc.goal == (0.08, 0.12)
+    Rd = R("paper-test-2")                       # [-e1 -e3 -e2]
+    assert np.array_equal(Rd, np.column_stack([[-1, 0, 0], [0, 0, -1], [0, -1, 0]]))
+    assert np.isclose(np.linalg.det(Rd), 1.0)
+    assert (sc.ipbc.kp, sc.ipbc.kd, sc.ipbc.ki, sc.ipbc.kdi) == (1.9, 0.6, 0.6, 0.1)
+
+
+def test_published_paths_reach_the_scenario_goal_rotations():
+    """The paper's intermediate points, rolled from identity, end at our R_d (within their rounding)."""
+    t1 = [SCENARIOS["paper-test-1"].start["ipbc"], (0.0801, 0.0079), (0.0801, 0.1179), (-0.1163, 0.0191),
+          SCENARIOS["paper-test-1"].goal]
+    t2 = [SCENARIOS["paper-test-2"].start["ipbc"], (-0.0799, -0.0526), (-0.1898, -0.0526), (0.0263, -0.0932),
+          SCENARIOS["paper-test-2"].goal]
+    assert geodesic_distance(integrate_path(t1), R("paper-test-1")) < 0.01
+    assert geodesic_distance(integrate_path(t2), R("paper-test-2")) < 0.01
+    # and not trivially: the two goals differ
+    assert geodesic_distance(R("paper-test-1"), R("paper-test-2")) > 1.0
+
+
+def test_regulation_is_the_papers():
+    sc = SCENARIOS["regulation"]
+    assert sc.goal == (0.0, 0.0) and sc.goal_rotation is None
+    assert sc.start["ipbc"] == (-0.09906, -0.06283)
+    assert sc.start["pid"] == (-0.09762, -0.05354)
+    assert (sc.ipbc.kp, sc.ipbc.kd, sc.ipbc.ki, sc.ipbc.kdi) == (1.1, 0.6, 1.2, 0.2)
+    assert (sc.pid.kp, sc.pid.kd, sc.pid.ki) == (5.4, 1.8, 1.7)
+    assert sc.pid.kp * sc.pid.kd > sc.pid.ki          # the paper's Hurwitz condition holds for its gains
+    assert sc.fixed_duration == 10.0
+
+
+def test_run_config_per_controller():
+    ipbc = RunConfig.build("regulation", controller="ipbc")
+    pid = RunConfig.build("regulation", controller="pid")
+    assert ipbc.start == (-0.09906, -0.06283) and ipbc.gains == {"kp": 1.1, "kd": 0.6, "ki": 1.2, "kdi": 0.2}
+    assert pid.start == (-0.09762, -0.05354) and pid.gains == {"kp": 5.4, "kd": 1.8, "ki": 1.7}
+    assert ipbc.duration == 10.0 and not ipbc.end_on_done and ipbc.planner is None
+    t1 = RunConfig.build("paper-test-1")
+    assert t1.planner == "paper" and t1.end_on_done and t1.clock == "lockstep"
+    assert RunConfig.build("paper-test-1", planner="shortest").planner == "shortest"
+
+
+def test_process_configs_carry_the_scenario(tmp_path):
+    cfg = RunConfig.build("paper-test-2", seed=7, driver="kinematic")
+    confs = cfg.process_configs(str(tmp_path))
+    assert set(confs) == {"robot", "servo", "high-level"}
+    hl = confs["high-level"]
+    assert hl["goal"] == [0.08, 0.12] and hl["goal_rotation"] == list(SCENARIOS["paper-test-2"].goal_rotation)
+    assert hl["gains"] == {"kp": 1.9, "kd": 0.6, "ki": 0.6, "kdi": 0.1} and hl["seed"] == 7
+    assert hl["run_dir"] == str(tmp_path)
+    json.dumps(confs)   # JSON-serialisable as written to <run_dir>/config/
+    again = RunConfig.from_dict(json.loads(json.dumps(cfg.as_dict())))
+    assert again == cfg
+
+
+def test_custom_needs_everything_and_validates():
+    with pytest.raises(ScenarioError, match="--start, --goal, --goal-rotation"):
+        RunConfig.build("custom")
+    rot = parse_rotation("0,-1,0, 1,0,0, 0,0,1")
+    cfg = RunConfig.build("custom", start=(-0.05, 0.0), goal=(0.05, 0.02), goal_rotation=rot)
+    assert cfg.start == (-0.05, 0.0) and cfg.goal_rotation == rot and cfg.planner == "paper"
+    with pytest.raises(ScenarioError, match="not a rotation"):
+        parse_rotation("1,0,0,0,1,0,0,0,1.000002")
+    with pytest.raises(ScenarioError, match="nine numbers"):
+        parse_rotation("1,0,0")
+    with pytest.raises(ScenarioError, match="off the plate"):
+        parse_point("0.17,0", "--goal")
+    with pytest.raises(ScenarioError, match="does not re-orient"):
+        RunConfig.build("regulation", goal_rotation=rot)
+    with pytest.raises(ScenarioError, match="does not plan"):
+        RunConfig.build("regulation", planner="paper")
+    assert parse_rotation("1 0 0 0 1 0 0 0 1.0000004") is not None     # within 1e-6 is a rotation
+
+
+def test_fault_specs_parse():
+    f = FaultSpec.parse("drop-images@2.5:rate=0.1,key=stereo")
+    assert f.kind == "drop-images" and f.at == 2.5 and f.params == {"rate": 0.1, "key": "stereo"}
+    assert FaultSpec.parse("kill-servo").at is None
+    for bad in ("", "Kill", "kill@", "kill@-1", "kill:rate"):
+        with pytest.raises(ScenarioError):
+            FaultSpec.parse(bad)
+    cfg = RunConfig.build("paper-test-1", faults=[f])
+    assert cfg.as_dict()["faults"][0]["spec"] == "drop-images@2.5:rate=0.1,key=stereo"
