@@ -106,6 +106,14 @@ class Event:
     msg: Any           # a messages.Message, or for liveliness events a bool (True: appeared)
 
 
+def _in_order(callback: Callable[[Any], None]) -> "zenoh.handlers.Callback":
+    """Run ``callback`` in Zenoh's receive thread. zenoh-python's default (``indirect=True``) gives every
+    subscriber its own Python thread, so samples of *different* keys from one session reach the event queue
+    in any order (a lockstep tick could overtake the images published before it). Callbacks here only
+    decode and enqueue, so running them in the network thread is cheap and keeps the transport's order."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 class TypedPublisher:
     def __init__(self, pub: zenoh.Publisher, spec: keys.KeySpec):
         self._pub, self.spec = pub, spec
@@ -197,7 +205,7 @@ class Node:
                 return
             sink(Event(spec.name, k, msg))
 
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        self._declared.append(self.session.declare_subscriber(key, _in_order(on_sample)))
 
     def watch_liveliness(self, spec: keys.KeySpec, handler: Callable[[Event], None] | None = None) -> None:
         """Liveliness tokens matching ``spec`` (wildcard): Event(msg=True) on appearance, False on loss."""
@@ -208,7 +216,7 @@ class Node:
             sink(Event(spec.name, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         self._declared.append(
-            self.session.liveliness().declare_subscriber(spec.wildcard(self.ns), on_sample, history=True))
+            self.session.liveliness().declare_subscriber(spec.wildcard(self.ns), _in_order(on_sample), history=True))
 
     def declare_token(self, spec: keys.KeySpec, **fields: str) -> None:
         assert self.session is not None

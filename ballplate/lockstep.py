@@ -45,9 +45,10 @@ class LockstepParticipant:
 class LockstepMaster:
     """The clock side. ``tick()`` publishes one tick and blocks until every live participant acked it."""
 
-    def __init__(self, node: Node, stall_timeout: float = 30.0):
+    def __init__(self, node: Node, stall_timeout: float = 30.0, stop: threading.Event | None = None):
         self.node = node
         self.stall_timeout = stall_timeout
+        self._stop = stop            # set (e.g. by SIGTERM): tick() and wait_for() return/raise promptly
         self._cv = threading.Condition()
         self._live: set[str] = set()
         self._acked: dict[str, int] = {}
@@ -88,6 +89,8 @@ class LockstepMaster:
         deadline = time.monotonic() + timeout
         with self._cv:
             while not set(required) <= self._live:
+                if self._stop is not None and self._stop.is_set():
+                    raise TimeoutError("stopped while waiting for lockstep participants")
                 left = deadline - time.monotonic()
                 if left <= 0:
                     missing = sorted(set(required) - self._live)
@@ -104,7 +107,7 @@ class LockstepMaster:
             while True:
                 # participants that left are not waited for; ones that joined meanwhile start next tick
                 pending = {p for p in waiting_for & self._live if self._acked.get(p, -1) < seq}
-                if not pending:
+                if not pending or (self._stop is not None and self._stop.is_set()):
                     return
                 left = deadline - time.monotonic()
                 if left <= 0:
