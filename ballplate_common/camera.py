@@ -96,7 +96,7 @@ class StereoCalibration:
 class StereoRigConfig:
     """Placement of the stereo head relative to the point it looks at (the plate's nominal centre)."""
 
-    look_at: tuple[float, float, float] = (0.55, 0.0, 0.55)
+    look_at: tuple[float, float, float] = (0.6, 0.0, 0.7)   # StationConfig.plate_center
     distance: float = 0.75          # m from the rig's midpoint to ``look_at``
     elevation_deg: float = 55.0     # angle of the line of sight below the horizontal
     azimuth_deg: float = 180.0      # direction from look_at to the rig, about world z (180: behind, -x side)

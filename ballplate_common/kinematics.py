@@ -1,0 +1,284 @@
+"""Kinematics of the serial arm holding the plate, parsed from its URDF (numpy only, no pybullet).
+
+The 200 Hz servo calls :meth:`ArmModel.solve_plate_orientation` every tick, so FK and the Jacobian are
+written for speed (precomputed fixed transforms, Rodrigues rotations, no scipy in the loop) and the IK is a
+damped-least-squares iteration that converges in one to three iterations when warm-started from the last
+solution. The task is 6-D (plate centre fixed in the world + full plate orientation, yaw held by the
+roll/pitch convention of :mod:`ballplate_common.plate`); the 7th degree of freedom is spent in the nullspace
+pulling the arm towards a comfortable posture.
+
+Jacobians are geometric, in the world frame, for the plate-frame origin: rows ``[v; omega]``.
+"""
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .plate import plate_rotation
+
+
+class KinematicsError(ValueError):
+    """A URDF the model cannot use, or an IK that failed to converge."""
+
+
+def rpy_matrix(r: float, p: float, y: float) -> np.ndarray:
+    """URDF rpy: fixed-axis roll about x, then pitch about y, then yaw about z (R = Rz Ry Rx)."""
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def _origin(elem: ET.Element | None) -> np.ndarray:
+    T = np.eye(4)
+    if elem is None:
+        return T
+    xyz = [float(v) for v in elem.get("xyz", "0 0 0").split()]
+    rpy = [float(v) for v in elem.get("rpy", "0 0 0").split()]
+    T[:3, :3] = rpy_matrix(*rpy)
+    T[:3, 3] = xyz
+    return T
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: rotation by ``angle`` about unit ``axis``."""
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    C = 1.0 - c
+    return np.array([
+        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+    ])
+
+
+def rotation_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis * angle); a fast Rodrigues for inner loops."""
+    x, y, z = (float(v) for v in rotvec)
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle < 1e-12:
+        return np.eye(3)
+    return _axis_rotation(np.array([x / angle, y / angle, z / angle]), angle)
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of ``R`` (axis * angle), robust near 0 and pi."""
+    cos_a = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    angle = math.acos(cos_a)
+    if angle < 1e-6:
+        return 0.5 * w
+    if angle > math.pi - 1e-4:  # near pi the antisymmetric part vanishes: use the symmetric part
+        d = np.diag(R)
+        i = int(np.argmax(d))
+        v = (R[:, i] + np.eye(3)[i]) / math.sqrt(max(2.0 * (1.0 + d[i]), 1e-12))
+        return v / np.linalg.norm(v) * angle
+    return w * (angle / (2.0 * math.sin(angle)))
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    lower: np.ndarray       # rad
+    upper: np.ndarray       # rad
+    velocity: np.ndarray    # rad/s
+    effort: np.ndarray      # N m
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray
+    iterations: int
+    position_error: float   # m, plate centre
+    rotation_error: float   # rad, geodesic
+    converged: bool
+
+
+class ArmModel:
+    """A serial chain from the URDF's root link to ``ee_link``, with a fixed ``tool`` transform to the
+    plate frame. Only revolute/continuous joints are actuated; fixed joints are folded into the chain."""
+
+    def __init__(self, urdf_path: str | Path, ee_link: str, tool: np.ndarray | None = None,
+                 base: np.ndarray | None = None):
+        self.urdf_path = str(urdf_path)
+        self.ee_link = ee_link
+        self.tool = np.eye(4) if tool is None else np.asarray(tool, float).copy()
+        self.base = np.eye(4) if base is None else np.asarray(base, float).copy()
+        root = ET.parse(self.urdf_path).getroot()
+        by_child = {j.find("child").get("link"): j for j in root.findall("joint")}  # type: ignore[union-attr]
+        chain: list[ET.Element] = []
+        link = ee_link
+        if link not in {lk.get("name") for lk in root.findall("link")}:
+            raise KinematicsError(f"link {ee_link!r} not in {self.urdf_path}")
+        while link in by_child:
+            j = by_child[link]
+            chain.append(j)
+            link = j.find("parent").get("link")  # type: ignore[union-attr]
+        chain.reverse()
+        self.base_link = link
+        # Fold fixed joints: each actuated joint i has a fixed pre-transform (parent frame -> joint frame at q=0)
+        pre: list[np.ndarray] = []
+        axes: list[np.ndarray] = []
+        names: list[str] = []
+        lower, upper, vel, eff = [], [], [], []
+        acc = np.eye(4)
+        for j in chain:
+            T = _origin(j.find("origin"))
+            jtype = j.get("type")
+            if jtype == "fixed":
+                acc = acc @ T
+                continue
+            if jtype not in ("revolute", "continuous"):
+                raise KinematicsError(f"joint {j.get('name')!r}: type {jtype!r} not supported")
+            pre.append(acc @ T)
+            acc = np.eye(4)
+            ax_el = j.find("axis")
+            ax = np.array([float(v) for v in (ax_el.get("xyz") if ax_el is not None else "1 0 0").split()])
+            axes.append(ax / np.linalg.norm(ax))
+            names.append(j.get("name", ""))
+            lim = j.find("limit")
+            if jtype == "continuous" or lim is None:
+                lo, hi = -math.inf, math.inf
+            else:
+                lo, hi = float(lim.get("lower", "-inf")), float(lim.get("upper", "inf"))
+            lower.append(lo)
+            upper.append(hi)
+            vel.append(float(lim.get("velocity", "inf")) if lim is not None else math.inf)
+            eff.append(float(lim.get("effort", "inf")) if lim is not None else math.inf)
+        if not pre:
+            raise KinematicsError(f"no actuated joint between {self.base_link!r} and {ee_link!r}")
+        self._pre = np.array(pre)
+        self._post = acc @ self.tool            # remaining fixed joints after the last actuated one, then tool
+        self._axes = np.array(axes)
+        self._pre_R = self._pre[:, :3, :3].copy()
+        self._pre_t = self._pre[:, :3, 3].copy()
+        self._axis_is_z = [bool(np.allclose(a, (0.0, 0.0, 1.0))) for a in axes]
+        self.joint_names: list[str] = names
+        self.limits = JointLimits(np.array(lower), np.array(upper), np.array(vel), np.array(eff))
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    # ------------------------------------------------------------------ forward kinematics
+    def _frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint axes (world), joint origins (world), and world_from_plate."""
+        R = self.base[:3, :3]
+        t = self.base[:3, 3]
+        n = self.dof
+        z = np.empty((n, 3))
+        p = np.empty((n, 3))
+        for i in range(n):
+            t = t + R @ self._pre_t[i]
+            R = R @ self._pre_R[i]
+            p[i] = t
+            if self._axis_is_z[i]:
+                c, s = math.cos(q[i]), math.sin(q[i])
+                z[i] = R[:, 2]
+                Rq = np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+            else:
+                z[i] = R @ self._axes[i]
+                Rq = _axis_rotation(self._axes[i], float(q[i]))
+            R = R @ Rq
+        T = np.empty((4, 4))
+        T[:3, :3] = R @ self._post[:3, :3]
+        T[:3, 3] = t + R @ self._post[:3, 3]
+        T[3] = (0.0, 0.0, 0.0, 1.0)
+        return z, p, T
+
+    def world_from_plate(self, q: np.ndarray) -> np.ndarray:
+        """4x4 pose of the plate frame (tool applied) at joint positions ``q``."""
+        return self._frames(np.asarray(q, float))[2]
+
+    def world_from_ee(self, q: np.ndarray) -> np.ndarray:
+        """4x4 pose of ``ee_link``'s URDF frame (no tool)."""
+        return self.world_from_plate(q) @ np.linalg.inv(self.tool)
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """6 x dof geometric Jacobian of the plate-frame origin, world frame, rows [v; omega]."""
+        z, p, T = self._frames(np.asarray(q, float))
+        return self._jacobian(z, p, T)
+
+    @staticmethod
+    def _jacobian(z: np.ndarray, p: np.ndarray, T: np.ndarray) -> np.ndarray:
+        d = T[:3, 3] - p
+        J = np.empty((6, len(z)))
+        J[0] = z[:, 1] * d[:, 2] - z[:, 2] * d[:, 1]   # z x d, written out (np.cross is slow for 7 rows)
+        J[1] = z[:, 2] * d[:, 0] - z[:, 0] * d[:, 2]
+        J[2] = z[:, 0] * d[:, 1] - z[:, 1] * d[:, 0]
+        J[3:] = z.T
+        return J
+
+    def joint_velocity(self, q: np.ndarray, twist: np.ndarray, damping: float = 1e-3,
+                       q_comfort: np.ndarray | None = None, nullspace_gain: float = 0.0) -> np.ndarray:
+        """Joint velocities realizing the plate twist ``[v; omega]`` (world frame), damped least squares
+        (the servo's velocity feed-forward)."""
+        J = self.jacobian(q)
+        A = J @ J.T + damping**2 * np.eye(6)
+        qd = J.T @ np.linalg.solve(A, np.asarray(twist, float))
+        if q_comfort is not None and nullspace_gain > 0:
+            J_pinv = J.T @ np.linalg.inv(A)
+            qd += (np.eye(self.dof) - J_pinv @ J) @ (nullspace_gain * (np.asarray(q_comfort) - q))
+        return qd
+
+    # ------------------------------------------------------------------ inverse kinematics
+    def solve_pose(self, R_target: np.ndarray, p_target: np.ndarray, q_seed: np.ndarray, *,
+                   q_comfort: np.ndarray | None = None, nullspace_gain: float = 0.5,
+                   max_iterations: int = 50, position_tolerance: float = 1e-6,
+                   rotation_tolerance: float = 1e-6, damping: float = 1e-3,
+                   limit_margin: float = 0.02, max_step: float = 0.3) -> IKResult:
+        """Damped least squares on the 6-D pose error with a nullspace pull towards ``q_comfort``.
+
+        Each iterate is clipped into the joint limits shrunk by ``limit_margin`` (rad), so the result is
+        always inside the limits; a target that needs a joint beyond them ends unconverged (``converged``
+        False) at the closest reachable posture rather than violating a limit.
+        """
+        R_target = np.asarray(R_target, float)
+        p_target = np.asarray(p_target, float)
+        q = np.array(q_seed, float)
+        lo = self.limits.lower + limit_margin
+        hi = self.limits.upper - limit_margin
+        q = np.clip(q, lo, hi)
+        eye6, eyen = np.eye(6), np.eye(self.dof)
+        e = np.zeros(6)
+        pos_err = rot_err = math.inf
+        it = 0
+        for it in range(max_iterations + 1):
+            z, p, T = self._frames(q)
+            e[:3] = p_target - T[:3, 3]
+            e[3:] = rotation_log(R_target @ T[:3, :3].T)   # world-frame rotation taking current to target
+            pos_err, rot_err = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if (pos_err <= position_tolerance and rot_err <= rotation_tolerance) or it == max_iterations:
+                break
+            J = self._jacobian(z, p, T)
+            A_inv = np.linalg.inv(J @ J.T + damping**2 * eye6)
+            J_pinv = J.T @ A_inv
+            dq = J_pinv @ e
+            if q_comfort is not None and nullspace_gain > 0:
+                dq += (eyen - J_pinv @ J) @ (nullspace_gain * (q_comfort - q))
+            step = float(np.max(np.abs(dq)))
+            if step > max_step:
+                dq *= max_step / step
+            q = np.clip(q + dq, lo, hi)
+        return IKResult(q, it, pos_err, rot_err,
+                        pos_err <= position_tolerance and rot_err <= rotation_tolerance)
+
+    def solve_plate_orientation(self, R_target: np.ndarray | tuple[float, float], q_seed: np.ndarray,
+                                plate_center_world: np.ndarray, **kwargs) -> IKResult:
+        """Joints that tilt the plate to ``R_target`` (a 3x3 rotation, or ``(roll, pitch)`` per
+        :func:`ballplate_common.plate.plate_rotation`) keeping its centre at ``plate_center_world``.
+        Keyword arguments go to :meth:`solve_pose`."""
+        if isinstance(R_target, tuple) or np.shape(R_target) == (2,):
+            roll, pitch = (float(v) for v in R_target)  # type: ignore[union-attr]
+            R = plate_rotation(roll, pitch)
+        else:
+            R = np.asarray(R_target, float)
+        return self.solve_pose(R, np.asarray(plate_center_world, float), q_seed, **kwargs)
+
+    def clamp(self, q: np.ndarray) -> np.ndarray:
+        return np.clip(q, self.limits.lower, self.limits.upper)

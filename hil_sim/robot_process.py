@@ -1,0 +1,499 @@
+"""The robot process: any :class:`~hil_sim.driver.RobotDriver` (simulated or hardware) behind the bus keys.
+
+Per control period (5 ms) the loop publishes ``joint_state`` (every period), ``stereo_images`` (whenever the
+driver captured a frame, 50 Hz), ``ground_truth`` (simulation only, also written to ``ground_truth.csv``),
+then lets the clock pass, applies the latest ``joint_command`` (the driver clamps it) and, for a simulated
+driver, steps it by one period. ``stereo_calibration`` is published once on activation and served by a
+queryable; ``robot_lifecycle`` (the driver's state) and ``lifecycle/<node>`` (this process's) on change.
+
+Clocks:
+
+* ``lockstep``: :class:`ballplate.lockstep.LockstepMaster` ticks after the state for t_k is out and waits for
+  every live participant's ack (the required ones must register first, within ``participant_timeout``).
+* ``realtime``: absolute-deadline pacing to the wall clock. A period that starts more than ``stall_threshold``
+  late is a stall: it is logged and the schedule re-anchored to now; missed time is never replayed in a burst.
+
+The loop itself is transport-agnostic (:class:`RobotLoop` with a :class:`LoopIO`): ``ballplate sim`` runs it
+without Zenoh (:func:`run_local`), the bus-facing process with :class:`ZenohIO` (:func:`run_process`).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import inspect
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+
+from ballplate_common import messages as msgs
+from ballplate_common.station import StationConfig
+from hil_sim.driver import (CommandError, ConfigError, DriverConfig, DriverError, LifecycleError, RobotDriver,
+                            config_from_dict)
+from hil_sim.ground_truth import GroundTruthWriter
+
+log = logging.getLogger("ballplate.robot")
+
+ClockMode = Literal["lockstep", "realtime"]
+
+DRIVERS: dict[str, str] = {
+    "pybullet": "hil_sim.pybullet_robot.driver:PybulletRobotDriver",
+    "kinematic": "hil_sim.kinematic_robot.driver:KinematicRobotDriver",
+}
+"""Driver names -> ``module:Class``. A hardware driver is named by its own ``module:Class`` in the config."""
+
+
+def driver_class(name: str) -> type[RobotDriver]:
+    target = DRIVERS.get(name, name)
+    module, sep, cls_name = target.partition(":")
+    if not sep:
+        raise ConfigError(f"driver {name!r}: not one of {', '.join(DRIVERS)} nor a 'module:Class' path")
+    try:
+        cls = getattr(importlib.import_module(module), cls_name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"driver {name!r}: cannot load {target} ({exc})") from None
+    if not (isinstance(cls, type) and issubclass(cls, RobotDriver)):
+        raise ConfigError(f"driver {name!r}: {target} is not a RobotDriver")
+    return cls
+
+
+@dataclass(frozen=True)
+class RobotProcessConfig:
+    """Everything the robot process needs. ``seed``, ``ball_start``, ``ball_orientation`` and ``hold_tilt``
+    (the plate's initial and held tilt) override the driver config's fields when given."""
+
+    name: str = "robot"                     # node name on the bus
+    driver: str = "pybullet"                # pybullet | kinematic | module:Class
+    driver_config: dict[str, Any] = field(default_factory=dict)
+    clock: ClockMode = "lockstep"
+    period: float = 0.005                   # s, control period (the paper's 5 ms)
+    duration: float | None = None           # s of driver time, then stop; None: until SIGINT/SIGTERM
+    seed: int | None = None
+    out_dir: str | None = None              # ground_truth.csv goes here (simulated drivers); None: no file
+    required_participants: list[str] = field(default_factory=list)
+    participant_timeout: float = 30.0       # wall s to wait for the required participants (lockstep)
+    stall_timeout: float = 30.0             # wall s a live participant may stay silent before it is dropped
+    stall_threshold: float = 0.05           # s late = a stall (realtime): log, re-anchor
+    ball_start: tuple[float, float] | None = None
+    ball_orientation: tuple[float, ...] | None = None   # 9 values, body -> plate at t=0, row-major
+    hold_tilt: tuple[float, float] | None = None   # (roll, pitch): the process servoes the plate there itself
+    publish_images: bool = True
+    station: StationConfig = field(default_factory=StationConfig)
+    bus: dict[str, Any] = field(default_factory=dict)   # BusConfig overrides (connect, namespace, ...)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period) and 0 < self.period <= 0.1):
+            raise ConfigError(f"period must be in (0, 0.1] s (got {self.period})")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError(f"duration must be positive (got {self.duration})")
+        for n in ("participant_timeout", "stall_timeout", "stall_threshold"):
+            if not getattr(self, n) > 0:
+                raise ConfigError(f"{n} must be positive")
+        if self.hold_tilt is not None and max(abs(v) for v in self.hold_tilt) > math.radians(20):
+            raise ConfigError(f"hold_tilt {self.hold_tilt} beyond 20 deg")
+        self.driver_settings()   # validates the driver name and its config now, not at start-up
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RobotProcessConfig":
+        return config_from_dict(cls, data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RobotProcessConfig":
+        try:
+            data = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: not JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a JSON object")
+        return cls.from_dict(data)
+
+    def driver_settings(self) -> DriverConfig:
+        """The driver's typed config with this process's overrides applied."""
+        base = config_from_dict(driver_class(self.driver).config_class, self.driver_config)
+        over: dict[str, Any] = {}
+        if self.seed is not None:
+            over["seed"] = self.seed
+        if self.ball_start is not None:
+            over["ball_start"] = tuple(self.ball_start)
+        if self.ball_orientation is not None:
+            over["ball_orientation"] = tuple(self.ball_orientation)
+        if self.hold_tilt is not None:
+            over["initial_tilt"] = tuple(self.hold_tilt)
+        over["control_period"] = self.period
+        if not self.publish_images:
+            over["images"] = False
+        try:
+            return dataclasses.replace(base, **over)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"driver_config: {exc}") from None
+
+    def make_driver(self) -> RobotDriver:
+        cls = driver_class(self.driver)
+        if "station" in inspect.signature(cls).parameters:   # simulated drivers take the station geometry
+            return cls(self.driver_settings(), station=self.station)  # type: ignore[call-arg]
+        return cls(self.driver_settings())  # type: ignore[call-arg]
+
+
+# ------------------------------------------------------------------------------------------- loop I/O
+class LoopIO:
+    """Where the loop's outputs go and its commands come from. The base class is the Zenoh-free one."""
+
+    def lifecycle(self, driver_msg: msgs.LifecycleState | None, node_msg: msgs.LifecycleState) -> None:
+        pass
+
+    def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
+        pass
+
+    def joint_state(self, msg: msgs.JointState) -> None:
+        pass
+
+    def images(self, msg: msgs.StereoImagePair) -> None:
+        pass
+
+    def ground_truth(self, msg: msgs.GroundTruth) -> None:
+        pass
+
+    def start(self) -> None:
+        """Called once before the first period (lockstep: wait for the required participants)."""
+
+    def tick(self, seq: int, t: float, period: float) -> None:
+        """The clock: between publishing t_k's state and applying commands (lockstep: tick + acks)."""
+
+    def latest_command(self) -> msgs.JointCommand | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class LoopStats:
+    periods: int = 0
+    frames: int = 0
+    commands: int = 0
+    refused: int = 0
+    stalls: int = 0
+    wall_time: float = 0.0
+    sim_time: float = 0.0
+    step_time: float = 0.0        # wall s inside driver.step (physics)
+    capture_time: float = 0.0     # wall s inside driver.capture (rendering)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
+
+
+class RobotLoop:
+    """One robot, one clock, one period at a time (see the module docstring)."""
+
+    def __init__(self, driver: RobotDriver, config: RobotProcessConfig, io: LoopIO | None = None,
+                 stop: threading.Event | None = None):
+        self.driver, self.cfg = driver, config
+        self.io = io or LoopIO()
+        self.stop = stop or threading.Event()
+        self.stats = LoopStats()
+        self._node_state: msgs.LifecycleStateName = "unconfigured"
+        self._seq_life = 0
+        self._hold_q: np.ndarray | None = None
+        self._writer: GroundTruthWriter | None = None
+        self._last_recorded = -1.0
+        self.monotonic: Callable[[], float] = time.monotonic      # realtime pacing clock (tests inject one)
+        self.sleep: Callable[[float], bool] = self.stop.wait       # sleep; True if stopped meanwhile
+        driver.listeners.append(lambda state, detail: self._publish_lifecycle())
+
+    # -------------------------------------------------------------- lifecycle
+    def _stamp(self) -> float:
+        return self.driver.now() if self.driver.state in ("inactive", "active") else 0.0
+
+    def _publish_lifecycle(self, detail: str = "") -> None:
+        self._seq_life += 1
+        stamp = self._stamp()
+        node_msg = msgs.LifecycleState(stamp=stamp, seq=self._seq_life, node=self.cfg.name, state=self._node_state,
+                                       detail=detail[:200])
+        self.io.lifecycle(self.driver.lifecycle_msg(stamp, self.cfg.name, self._seq_life), node_msg)
+
+    def _set_node_state(self, state: msgs.LifecycleStateName, detail: str = "") -> None:
+        if state != self._node_state:
+            self._node_state = state
+            self._publish_lifecycle(detail)
+
+    # -------------------------------------------------------------- run
+    def run(self) -> int:
+        """Configure, activate, loop until the duration cap or ``stop``; deactivate, shut down. Exit status."""
+        d, cfg = self.driver, self.cfg
+        status = 0
+        t_wall0 = time.perf_counter()
+        try:
+            self._publish_lifecycle()
+            d.configure()
+            self._set_node_state("inactive")
+            if cfg.out_dir is not None and d.simulated:
+                self._writer = GroundTruthWriter(Path(cfg.out_dir) / "ground_truth.csv")
+            if cfg.hold_tilt is not None:
+                self._hold_q = self._solve_hold(cfg.hold_tilt)
+            self.io.start()
+            d.activate()
+            self.io.calibration(d.calibration().to_msg(d.now()))
+            self._set_node_state("active")
+            t_wall0 = time.perf_counter()
+            if cfg.clock == "realtime":
+                self._run_realtime()
+            else:
+                self._run_lockstep()
+        except TimeoutError as exc:   # required participants missing (or a signal while waiting for them)
+            if self.stop.is_set():
+                log.info("stopped before the start: %s", exc)
+            else:
+                log.error("%s", exc)
+                self._set_node_state("error", str(exc))
+                status = 1
+        except (DriverError, LifecycleError) as exc:
+            log.error("driver failed: %s", exc)
+            self._set_node_state("error", str(exc))
+            status = 1
+        finally:
+            self.stats.wall_time = time.perf_counter() - t_wall0
+            self._finish()
+        return status
+
+    def _finish(self) -> None:
+        d = self.driver
+        try:
+            if d.state in ("inactive", "active"):
+                self._record()        # the final state, at the end time
+                self.stats.sim_time = d.now()
+            if d.state == "active":
+                d.deactivate()
+            if d.state in ("unconfigured", "inactive"):
+                d.shutdown()
+            elif d.state == "error":
+                d.on_error()
+        except Exception as exc:   # shutting down: report, never mask the exit
+            log.error("shutdown: %s", exc)
+        finally:
+            if self._writer is not None:
+                self._writer.close()
+            if self._node_state != "error":
+                self._set_node_state("finalized")
+            self.io.close()
+
+    def _solve_hold(self, tilt: tuple[float, float]) -> np.ndarray:
+        st = self.cfg.station
+        arm = st.arm_model()
+        home = np.array(st.home_q, float)
+        res = arm.solve_plate_orientation(tuple(tilt), self.driver.read().position, np.array(st.plate_center),
+                                          q_comfort=home, max_iterations=200, position_tolerance=1e-9,
+                                          rotation_tolerance=1e-9)
+        if res.position_error > 1e-6 or res.rotation_error > 1e-6:
+            raise DriverError(f"hold_tilt {tilt} is not reachable")
+        return res.q
+
+    def _done(self) -> bool:
+        if self.stop.is_set():
+            return True
+        dur = self.cfg.duration
+        return dur is not None and self.driver.now() >= dur - 1e-9
+
+    def _record(self) -> None:
+        gt = self.driver.ground_truth()
+        if gt is not None and gt.stamp != self._last_recorded:   # one row per instant
+            self._last_recorded = gt.stamp
+            if self._writer is not None:
+                self._writer.write(gt)
+            self.io.ground_truth(gt.to_msg(self.stats.periods))
+
+    def _publish_state(self, k: int) -> None:
+        d = self.driver
+        self.io.joint_state(d.read().to_msg(k))
+        t0 = time.perf_counter()
+        frame = d.capture()
+        self.stats.capture_time += time.perf_counter() - t0
+        if frame is not None:
+            self.io.images(frame.to_msg(self.stats.frames))
+            self.stats.frames += 1
+        self._record()
+
+    def _apply_command(self) -> None:
+        d = self.driver
+        if self._hold_q is not None:
+            d.write(self._hold_q, None)
+            return
+        cmd = self.io.latest_command()
+        if cmd is None:
+            d.check_watchdog()       # commands stopped: the driver holds after its command_timeout
+            return
+        self.stats.commands += 1
+        try:
+            res = d.write(cmd.position, cmd.velocity)
+        except CommandError as exc:
+            self.stats.refused += 1
+            if self.stats.refused <= 5 or self.stats.refused % 1000 == 0:
+                log.warning("joint command #%d refused: %s", self.stats.refused, exc)
+            return
+        if res.clamped and (d.clamp_count <= 5 or d.clamp_count % 1000 == 0):
+            log.warning("joint command clamped (%s), %d so far", res.detail, d.clamp_count)
+
+    def _advance(self) -> None:
+        d = self.driver
+        if d.simulated:
+            t0 = time.perf_counter()
+            d.step(self.cfg.period)
+            self.stats.step_time += time.perf_counter() - t0
+
+    def _run_lockstep(self) -> None:
+        k = 0
+        while not self._done():
+            self._publish_state(k)
+            self.io.tick(k, self.driver.now(), self.cfg.period)
+            self._apply_command()
+            self._advance()
+            k += 1
+            self.stats.periods = k
+
+    def _run_realtime(self) -> None:
+        period, k = self.cfg.period, 0
+        anchor, k_anchor = self.monotonic(), 0
+        while not self._done():
+            deadline = anchor + (k - k_anchor) * period
+            now = self.monotonic()
+            if now < deadline:
+                if self.sleep(deadline - now):
+                    break
+            elif now - deadline > self.cfg.stall_threshold:
+                self.stats.stalls += 1
+                log.warning("realtime: period %d started %.1f ms late (stall), re-anchoring", k,
+                            (now - deadline) * 1e3)
+                anchor, k_anchor = now, k
+            self._publish_state(k)
+            self._apply_command()
+            self._advance()
+            k += 1
+            self.stats.periods = k
+
+
+# ------------------------------------------------------------------------------------------- Zenoh
+class ZenohIO(LoopIO):
+    """The bus side: typed publishers on the keys of ballplate_common.keys, the lockstep master, commands."""
+
+    def __init__(self, config: RobotProcessConfig, node: Any, stop: threading.Event | None = None):
+        from ballplate_common import keys
+
+        self.cfg, self.node = config, node
+        self.keys = keys
+        block = config.clock == "lockstep"   # lockstep never drops; realtime drops stale images under congestion
+        self._js = node.publisher(keys.JOINT_STATE)
+        self._img = node.publisher(keys.STEREO_IMAGES, block=block)
+        self._cal = node.publisher(keys.STEREO_CALIBRATION)
+        self._rl = node.publisher(keys.ROBOT_LIFECYCLE)
+        self._nl = node.publisher(keys.NODE_LIFECYCLE, node=config.name)
+        self._gt = node.publisher(keys.GROUND_TRUTH)
+        self._calibration: msgs.StereoCalibrationMsg | None = None
+        node.serve(keys.STEREO_CALIBRATION, lambda: self._calibration)
+        self._cmd_lock = threading.Lock()
+        self._latest: msgs.JointCommand | None = None
+        node.subscribe(keys.JOINT_COMMAND, self._on_command)
+        self.master = None
+        if config.clock == "lockstep":
+            from ballplate.lockstep import LockstepMaster
+
+            self.master = LockstepMaster(node, stall_timeout=config.stall_timeout, stop=stop)
+
+    def _on_command(self, ev: Any) -> None:   # Zenoh thread
+        with self._cmd_lock:
+            self._latest = ev.msg
+
+    def lifecycle(self, driver_msg: msgs.LifecycleState | None, node_msg: msgs.LifecycleState) -> None:
+        if driver_msg is not None:
+            self._rl.put(driver_msg)
+        self._nl.put(node_msg)
+
+    def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
+        self._calibration = msg
+        self._cal.put(msg)
+
+    def joint_state(self, msg: msgs.JointState) -> None:
+        self._js.put(msg)
+
+    def images(self, msg: msgs.StereoImagePair) -> None:
+        self._img.put(msg)
+
+    def ground_truth(self, msg: msgs.GroundTruth) -> None:
+        self._gt.put(msg)
+
+    def start(self) -> None:
+        if self.master is not None and self.cfg.required_participants:
+            log.info("waiting up to %.0f s for lockstep participants: %s", self.cfg.participant_timeout,
+                     ", ".join(self.cfg.required_participants))
+            self.master.wait_for(list(self.cfg.required_participants), self.cfg.participant_timeout)
+
+    def tick(self, seq: int, t: float, period: float) -> None:
+        if self.master is not None:
+            self.master.tick(seq, t, period)
+
+    def latest_command(self) -> msgs.JointCommand | None:
+        """The newest command (one per period is applied; older ones are superseded, as on a real servo bus)."""
+        with self._cmd_lock:
+            cmd, self._latest = self._latest, None
+        return cmd
+
+
+def run_process(config: RobotProcessConfig, stop: threading.Event | None = None) -> int:
+    """The bus-facing robot process (exit status)."""
+    from ballplate.bus import BusConfig, Node
+
+    bus = BusConfig.from_env(**config.bus)
+    driver = config.make_driver()
+    node = Node(config.name, bus, logger=log)
+    try:
+        node.open()
+    except ConnectionError as exc:
+        log.error("%s", exc)
+        return 1
+    try:
+        stop = stop or threading.Event()
+        io = ZenohIO(config, node, stop)
+        loop = RobotLoop(driver, config, io, stop)
+        status = loop.run()
+        s = loop.stats
+        log.info("stopped at t=%.3f s: %d periods, %d frames, %d commands (%d refused, %d clamped), "
+                 "realtime factor %.2f (physics %.2f ms/period, render %.2f ms/frame), %d stall(s)%s",
+                 s.sim_time, s.periods, s.frames, s.commands, s.refused, driver.clamp_count, s.realtime_factor,
+                 1e3 * s.step_time / max(s.periods, 1), 1e3 * s.capture_time / max(s.frames, 1), s.stalls,
+                 f", dropped participants: {io.master.dropped}" if io.master is not None and io.master.dropped else "")
+        return status
+    finally:
+        node.close()
+
+
+def run_local(config: RobotProcessConfig, stop: threading.Event | None = None) -> tuple[int, LoopStats]:
+    """The loop without any bus (``ballplate sim``): free-running lockstep with no participants."""
+    driver = config.make_driver()
+    loop = RobotLoop(driver, config, LoopIO(), stop)
+    status = loop.run()
+    return status, loop.stats
+
+
+def main(config_path: str | None = None) -> int:
+    """``ballplate service robot --config FILE`` / ``python -m hil_sim.robot_process --config FILE``."""
+    from ballplate.bus import setup_logging, stop_on_signals
+
+    if config_path is None:
+        ap = argparse.ArgumentParser(prog="hil_sim.robot_process")
+        ap.add_argument("--config", required=True)
+        config_path = ap.parse_args().config
+    cfg = RobotProcessConfig.load(config_path)
+    setup_logging(cfg.name)
+    stop = stop_on_signals()
+    return run_process(cfg, stop)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,242 @@
+"""The robot process as a real subprocess behind a real Zenoh router, with a fake lockstep participant here:
+ticks wait for acks, state for t_k precedes tick k, commands are applied, a vanished participant is dropped
+and the clock goes on, the ground truth is complete after SIGTERM; config loading; realtime mode."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ballplate_common import keys
+from ballplate_common import messages as m
+from ballplate_common.station import StationConfig
+from hil_sim.driver import ConfigError
+from hil_sim.ground_truth import HEADER, read_ground_truth
+from hil_sim.robot_process import RobotProcessConfig, run_local
+
+PERIOD = 0.005
+
+
+def _start(tmp_path: Path, cfg: dict) -> subprocess.Popen:
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps(cfg))
+    return subprocess.Popen([sys.executable, "-m", "hil_sim.robot_process", "--config", str(path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+
+
+def _next(node, name: str, timeout: float = 60.0):
+    """Next event called ``name`` on ``node``'s queue (others are kept in order in ``node.seen``)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            ev = node.events.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        node.seen.append(ev)
+        if ev.key_name == name:
+            return ev.msg
+    raise AssertionError(f"no {name} within {timeout} s")
+
+
+def _open(name: str):
+    from ballplate.bus import BusConfig, Node
+
+    node = Node(name, BusConfig.from_env()).open()
+    node.seen = []
+    return node
+
+
+def _stop(proc: subprocess.Popen) -> tuple[int, str]:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return proc.returncode, err
+
+
+def test_lockstep_with_a_participant_that_vanishes(zenoh_router, tmp_path) -> None:
+    from ballplate.lockstep import LockstepParticipant
+
+    observer = _open("observer")
+    for spec in (keys.JOINT_STATE, keys.CLOCK_TICK, keys.STEREO_IMAGES, keys.ROBOT_LIFECYCLE, keys.GROUND_TRUTH):
+        observer.subscribe(spec)
+    fake = _open("fake")
+    part = LockstepParticipant(fake)
+    cmd_pub = fake.publisher(keys.JOINT_COMMAND)
+    proc = _start(tmp_path, {"driver": "kinematic", "out_dir": str(tmp_path), "required_participants": ["fake"],
+                             "participant_timeout": 60, "ball_start": [0.02, 0.01], "hold_tilt": None})
+    try:
+        # ticks wait for acks: hold the ack of tick 0, no tick 1 comes
+        tick0 = _next(fake, "clock_tick")
+        assert tick0.seq == 0 and tick0.stamp == 0.0 and tick0.period == pytest.approx(PERIOD)
+        time.sleep(0.5)
+        assert not any(e.key_name == "clock_tick" for e in list(fake.events.queue))
+        # the participant drives the arm: joint 7 +0.2 rad, commanded from tick 0 on
+        js0 = _next(observer, "joint_state")
+        target = np.array(js0.position)
+        target[6] += 0.2
+        tick = tick0
+        for k in range(60):
+            assert tick.seq == k and tick.stamp == pytest.approx(k * PERIOD, abs=1e-9)
+            cmd_pub.put(m.JointCommand(stamp=tick.stamp, seq=k, position=target.tolist(), velocity=[0.0] * 7))
+            part.ack(tick)
+            tick = _next(fake, "clock_tick")
+        # the observer saw, for every tick k, the joint state for t_k before tick k
+        ticks_seen = 0
+        while ticks_seen < 50:
+            _next(observer, "clock_tick")
+            ticks_seen += 1
+        last_js: dict[int, float] = {}
+        for ev in observer.seen:
+            if ev.key_name == "joint_state":
+                last_js[len(last_js)] = ev.msg.stamp
+            elif ev.key_name == "clock_tick":
+                assert ev.msg.stamp in last_js.values(), f"tick {ev.msg.seq} before its joint state"
+        states = [e.msg for e in observer.seen if e.key_name == "joint_state"]
+        assert states[-1].position[6] == pytest.approx(target[6], abs=1e-6)   # the commands were applied
+        frames = [e.msg for e in observer.seen if e.key_name == "stereo_images"]
+        assert frames and all(abs(f.stamp / 0.02 - round(f.stamp / 0.02)) < 1e-6 for f in frames)
+        assert frames[0].width == 640 and len(frames[0].left) == 640 * 480
+        assert [e.msg.state for e in observer.seen if e.key_name == "robot_lifecycle"][-1] == "active"
+        cal = observer.query(keys.STEREO_CALIBRATION, timeout=5.0)
+        expected = StationConfig().stereo_rig().build()
+        assert cal is not None and np.allclose(cal.world_from_left, expected.world_from_left.ravel())
+        # the participant vanishes: dropped, the clock goes on without it
+        seq_left = tick.seq
+        fake.close()
+        later = _next(observer, "clock_tick", timeout=60)
+        while later.seq < seq_left + 100:
+            later = _next(observer, "clock_tick", timeout=60)
+    finally:
+        rc, err = _stop(proc)
+        observer.close()
+    assert rc == 0, err
+    assert "fake disappeared" in err
+    text = (tmp_path / "ground_truth.csv").read_text()
+    assert text.startswith(HEADER + "\n") and text.endswith("\n")
+    gt = read_ground_truth(tmp_path / "ground_truth.csv")
+    assert len(gt) >= seq_left + 100
+    assert np.allclose(np.diff(gt.t), PERIOD)
+    assert np.allclose(gt.quaternion[0], [1, 0, 0, 0]) and gt.position[0, :2] == pytest.approx([0.02, 0.01])
+
+
+def test_missing_required_participant_is_a_clear_error(zenoh_router, tmp_path) -> None:
+    proc = _start(tmp_path, {"driver": "kinematic", "required_participants": ["servo", "nobody"],
+                             "participant_timeout": 1.0, "publish_images": False})
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert "did not register: nobody, servo" in err
+
+
+def test_duration_cap_and_realtime_clock(zenoh_router, tmp_path) -> None:
+    """Realtime pacing with the pybullet driver and images: stops at the cap, exits 0; rows = periods + 1
+    whatever stalls the machine had (stalls re-anchor, they do not shorten the simulated time)."""
+    observer = _open("observer")
+    observer.subscribe(keys.JOINT_STATE)
+    proc = _start(tmp_path, {"driver": "pybullet", "clock": "realtime", "duration": 0.3, "out_dir": str(tmp_path),
+                             "hold_tilt": [0.0, 0.02]})
+    try:
+        _, err = proc.communicate(timeout=120)
+    finally:
+        observer.close()
+    assert proc.returncode == 0, err
+    gt = read_ground_truth(tmp_path / "ground_truth.csv")
+    assert len(gt) == 61 and gt.t[-1] == pytest.approx(0.3)
+    assert np.allclose(gt.plate_pitch, 0.02, atol=1e-5)
+    assert gt.position[-1, 0] > gt.position[0, 0]          # pitch > 0 rolls the ball to +x
+    assert "stopped at t=0.300" in err
+
+
+def test_lockstep_without_participants_runs_free_and_stops_at_the_cap(zenoh_router, tmp_path) -> None:
+    proc = _start(tmp_path, {"driver": "kinematic", "duration": 0.2, "out_dir": str(tmp_path),
+                             "publish_images": False})
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert len(read_ground_truth(tmp_path / "ground_truth.csv")) == 41
+
+
+# ----------------------------------------------------------------------------------------- config
+def test_config_from_dict_and_overrides() -> None:
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "seed": 7, "ball_start": [0.05, -0.02],
+                                        "hold_tilt": [0.01, 0.0], "driver_config": {"image_noise_sigma": 1.0},
+                                        "clock": "realtime", "duration": 2})
+    d = cfg.driver_settings()
+    assert (d.seed, d.ball_start, d.initial_tilt, d.image_noise_sigma) == (7, (0.05, -0.02), (0.01, 0.0), 1.0)
+    assert cfg.duration == 2.0 and cfg.clock == "realtime"
+
+
+@pytest.mark.parametrize("data,needle", [
+    ({"drivr": "pybullet"}, "unknown key(s) drivr"),
+    ({"driver_config": {"physics_hertz": 1000}}, "unknown key(s) physics_hertz"),
+    ({"station": {"plate_centre": [0, 0, 1]}}, "station: unknown key(s) plate_centre"),
+    ({"driver": "warp_drive"}, "warp_drive"),
+    ({"clock": "sundial"}, "clock"),
+    ({"duration": -1}, "duration"),
+    ({"driver_config": {"frame_period": 0.0215}}, "multiple of the physics step"),
+])
+def test_bad_configs_are_clear_errors(data, needle) -> None:
+    with pytest.raises(ConfigError, match=None) as exc:
+        cfg = RobotProcessConfig.from_dict(data)
+        cfg.make_driver()
+    assert needle in str(exc.value)
+
+
+def test_bad_config_file_via_the_service_command(tmp_path) -> None:
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps({"driver": "kinematic", "colour": "blue"}))
+    proc = subprocess.run([sys.executable, "-m", "ballplate.cli", "service", "robot", "--config", str(path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "unknown key(s) colour" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_local_loop_realtime_factor_is_reported(tmp_path) -> None:
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "duration": 0.1, "out_dir": str(tmp_path),
+                                        "publish_images": False, "hold_tilt": [0.02, 0.0]})
+    status, stats = run_local(cfg)
+    assert status == 0 and stats.periods == 20 and stats.sim_time == pytest.approx(0.1)
+    assert math.isfinite(stats.realtime_factor) and stats.realtime_factor > 0
+    gt = read_ground_truth(tmp_path / "ground_truth.csv")
+    assert gt.position[-1, 1] < gt.position[0, 1]          # roll > 0 rolls the ball to -y
+
+
+def test_realtime_stall_is_logged_and_re_anchored_without_a_burst(tmp_path, caplog) -> None:
+    """A fake wall clock: period 10 takes 100 ms (a stall). Afterwards periods start 5 ms apart again
+    (re-anchored), not back to back to catch up."""
+    from hil_sim.robot_process import LoopIO, RobotLoop
+
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "clock": "realtime", "duration": 0.15,
+                                        "publish_images": False})
+    clock = {"now": 100.0}
+    starts: list[float] = []
+
+    class IO(LoopIO):
+        def joint_state(self, msg: m.JointState) -> None:
+            starts.append(clock["now"])
+            if msg.seq == 10:
+                clock["now"] += 0.1              # the machine stalls for 100 ms
+
+    def sleep(dt: float) -> bool:
+        clock["now"] += dt
+        return False
+
+    loop = RobotLoop(cfg.make_driver(), cfg, IO())
+    loop.monotonic, loop.sleep = (lambda: clock["now"]), sleep
+    assert loop.run() == 0
+    gaps = np.diff(starts)
+    assert loop.stats.stalls == 1 and "stall" in caplog.text
+    assert np.allclose(gaps[:10], PERIOD)                     # paced before
+    assert gaps[10] == pytest.approx(0.1)                     # the stall itself
+    assert np.allclose(gaps[11:], PERIOD)                     # paced after: no burst of missed periods
+    assert loop.stats.periods == 30                           # simulated time is not skipped either
