@@ -1,0 +1,49 @@
+"""``ballplate service NAME --config FILE``: run one process of the stack in the foreground.
+
+Each service is an entry ``"module:function"``; the function takes the config file's path and returns an exit
+status. Modules are imported only when their service is started (the servo must not pay for the robot's
+pybullet import, and vice versa).
+"""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+SERVICES: dict[str, str] = {
+    "robot": "hil_sim.robot_process:main",
+    "servo": "services.servo.service:main",
+    "high-level": "services.highlevel.service:main",
+    "router": "ballplate.router:main",
+}
+
+
+_CONFIG_ERRORS = ("ConfigError", "JSONDecodeError", "ScenarioError")
+"""Exception class names (in any service) that mean the config file is wrong, not the program."""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("service", help="run one process of the stack (robot, servo, high-level, router)")
+    p.add_argument("name", metavar="NAME", help=f"one of: {', '.join(SERVICES)}")
+    p.add_argument("--config", required=True, metavar="FILE", help="the service's JSON config")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ballplate.cli import UserError
+
+    if args.name not in SERVICES:
+        raise UserError(f"unknown service {args.name!r} (choose from {', '.join(SERVICES)})")
+    path = Path(args.config)
+    if not path.is_file():
+        raise UserError(f"config file {args.config} not found")
+    module, _, func = SERVICES[args.name].partition(":")
+    try:
+        entry = getattr(importlib.import_module(module), func)
+    except (ModuleNotFoundError, AttributeError) as exc:
+        raise UserError(f"service {args.name!r} is not available ({exc})") from None
+    try:
+        return int(entry(str(path)) or 0)
+    except ValueError as exc:   # a bad config (JSON, unknown key, value out of range) is the user's: one line
+        if any(c.__name__ in _CONFIG_ERRORS for c in type(exc).__mro__):
+            raise UserError(f"{path}: {exc}") from None
+        raise

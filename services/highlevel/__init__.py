@@ -1,0 +1,1 @@
+"""The high level: stereo vision, Kalman filter, planner, IPBC/PID, allocation, orientation odometry."""

@@ -1,0 +1,148 @@
+"""Configuration of the high-level service (the paper's Xubuntu computer): vision, filter, planner, controller.
+
+The launcher (``ballplate.scenarios.RunConfig.highlevel_config``) writes the scenario keys (clock, run_dir,
+controller, gains, planner, goal, goal_rotation, initial_rotation, seed); everything else has a default.
+Unknown keys are rejected with their name.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from ballplate.bus import BusConfig
+from ballplate_common.params import BallPlateParams
+from ballplate_common.station import StationConfig
+from services.servo.config import ConfigError, bus_from_dict, dataclass_from_dict, positive
+
+IDENTITY9: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+DEFAULT_GAINS: dict[str, dict[str, float]] = {
+    "ipbc": {"kp": 1.9, "kd": 0.6, "ki": 0.6, "kdi": 0.1},   # paper Sec. VI-B (tracking tests)
+    "pid": {"kp": 5.4, "kd": 1.8, "ki": 1.7},                 # paper Sec. VI-A
+}
+
+
+def _rotation(vals: tuple[float, ...], name: str) -> np.ndarray:
+    R = np.asarray(vals, float).reshape(3, 3)
+    if not np.all(np.isfinite(R)) or np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6:
+        raise ConfigError(f"{name} is not a rotation matrix (nine numbers, row-major)")
+    return R
+
+
+@dataclass(frozen=True)
+class HighLevelConfig:
+    """Times in s (simulated in lockstep), lengths in m, angles in rad."""
+
+    name: str = "high-level"
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    run_dir: str = ""                     # plan.json, estimates.csv, checkpoint.json ("" : write nothing)
+    seed: int = 0                         # accepted from the launcher; the high level draws no random numbers
+    # ---- scenario
+    start: tuple[float, float] | None = None   # nominal start, only compared with the measured one (logged)
+    goal: tuple[float, float] = (0.0, 0.0)
+    goal_rotation: tuple[float, ...] | None = None      # body -> plate, row-major; None: position only
+    initial_rotation: tuple[float, ...] = IDENTITY9     # the ball's orientation at t = 0 (odometry start)
+    planner: Literal["paper", "shortest"] | None = "paper"   # None: regulation (no planning)
+    regulation: bool | None = None        # None: regulation iff there is no goal rotation or no planner
+    controller: Literal["ipbc", "pid"] = "ipbc"
+    gains: dict[str, float] = field(default_factory=dict)   # empty: the paper's gains for the controller
+    trajectory: dict[str, Any] = field(default_factory=dict)  # limits of the time law (trajectory module)
+    max_tilt: float = math.radians(10.0)  # allocation limit (the servo clamps to its own too)
+    rate_feedforward: bool = True         # send the setpoint's rate (last change / frame period) for the servo
+    # ---- orientation correction (beyond the paper)
+    orientation_tolerance: float = 0.15   # d_r above which a settled ball gets a correction maneuver
+    correction_planner: Literal["paper", "shortest"] = "shortest"
+    max_corrections: int = 2
+    odometry_min_step: float = 1.0e-3     # m between odometry polyline vertices (deadband against jitter)
+    # ---- estimation
+    vision: dict[str, Any] = field(default_factory=dict)   # ballplate_common.vision.pipeline.VisionConfig
+    use_tilt_input: bool = True           # feed the measured plate tilt's acceleration to the filter
+    frame_period: float = 0.02            # s between stereo pairs (50 Hz)
+    coast_limit: float = 0.25             # s without a measurement before the maneuver is stopped
+    acquire_frames: int = 25              # consecutive converged, at-rest frames before planning
+    acquire_speed: float = 0.005          # m/s: "at rest" (mean over 0.25 s of filtered positions)
+    acquire_position_std: float = 0.003   # m: filter position standard deviation when "converged"
+    # ---- settling / done
+    settle_time: float = 1.0              # s the ball must stay slow and close to the goal
+    settle_speed: float = 0.01            # m/s (mean over 0.25 s of filtered positions)
+    settle_tolerance: float = 0.01        # m from the goal
+    settle_timeout: float = 20.0          # s in settling before giving up on it (done, detail says so)
+    # ---- safety
+    servo_trip_grace: float = 0.1         # s after our first setpoint in which a tripped servo status is old news
+    calibration_timeout: float = 1.0      # s per calibration query attempt (retried until it arrives)
+    # ---- persistence
+    checkpoint_every: int = 25            # frames between checkpoints (0: never)
+    resume: bool = True                   # resume from <run_dir>/checkpoint.json if it is from this run
+    resume_max_gap: float = 60.0          # s between the checkpoint and our first frame, at most, to resume
+    station: StationConfig = field(default_factory=StationConfig)
+    params: BallPlateParams = field(default_factory=BallPlateParams)
+    bus: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for n in ("max_tilt", "orientation_tolerance", "frame_period", "coast_limit", "acquire_speed",
+                  "acquire_position_std", "settle_time", "settle_speed", "settle_tolerance", "settle_timeout",
+                  "calibration_timeout", "resume_max_gap"):
+            positive(n, getattr(self, n))
+        if self.max_tilt > math.radians(30):
+            raise ConfigError("max_tilt must be <= 30 deg")
+        half = self.params.workspace_half
+        if not all(math.isfinite(v) and abs(v) <= half for v in self.goal):
+            raise ConfigError(f"goal {self.goal} is off the workspace (|x|, |y| <= {half:.3f} m)")
+        if self.goal_rotation is not None:
+            _rotation(self.goal_rotation, "goal_rotation")
+        _rotation(self.initial_rotation, "initial_rotation")
+        if not self.is_regulation and self.goal_rotation is None:
+            raise ConfigError("a re-orientation (regulation false) needs goal_rotation")
+        if not self.is_regulation and self.planner is None:
+            raise ConfigError("a re-orientation (regulation false) needs a planner")
+        needed = set(DEFAULT_GAINS[self.controller])
+        if self.gains and set(self.gains) != needed:
+            raise ConfigError(f"gains for {self.controller} must be exactly {sorted(needed)} (got {sorted(self.gains)})")
+        for k, v in self.gains.items():
+            positive(f"gains.{k}", v)
+        for n in ("acquire_frames", "max_corrections", "checkpoint_every"):
+            if getattr(self, n) < 0:
+                raise ConfigError(f"{n} must be >= 0")
+        if self.odometry_min_step < 0:
+            raise ConfigError("odometry_min_step must be >= 0")
+        # the sub-configurations of other modules: build them once here so a bad value fails at load time
+        from ballplate_common.control import IPBCGains, PIDGains
+        from ballplate_common.trajectory import TrajectoryLimits
+        from ballplate_common.vision.pipeline import VisionConfig
+
+        for what, build in (("gains", lambda: (IPBCGains if self.controller == "ipbc" else PIDGains)(
+                                **self.controller_gains)),
+                            ("trajectory", lambda: TrajectoryLimits(**self.trajectory)),
+                            ("vision", lambda: VisionConfig.from_dict(self.vision))):
+            try:
+                build()
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"{what}: {exc}") from None
+
+    @property
+    def is_regulation(self) -> bool:
+        if self.regulation is not None:
+            return self.regulation
+        return self.goal_rotation is None or self.planner is None
+
+    @property
+    def controller_gains(self) -> dict[str, float]:
+        return dict(self.gains) if self.gains else dict(DEFAULT_GAINS[self.controller])
+
+    @property
+    def goal_R(self) -> np.ndarray | None:
+        return None if self.goal_rotation is None else _rotation(self.goal_rotation, "goal_rotation")
+
+    @property
+    def initial_R(self) -> np.ndarray:
+        return _rotation(self.initial_rotation, "initial_rotation")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "HighLevelConfig":
+        return dataclass_from_dict(cls, data)
+
+    def bus_config(self) -> BusConfig:
+        return bus_from_dict(self.bus)
