@@ -74,6 +74,10 @@ class LockstepMaster:
 
     def _on_ack(self, ev: Event) -> None:
         ack: msgs.ClockAck = ev.msg
+        if ev.key.rsplit("/", 1)[-1] != ack.participant:
+            # an ack must come on its sender's own key (which access control restricts): no acking for others
+            self.node.rejections.add(keys.CLOCK_ACK.name, f"ack for {ack.participant!r} on {ev.key}")
+            return
         with self._cv:
             if ack.seq > self._acked.get(ack.participant, -1):
                 self._acked[ack.participant] = ack.seq
