@@ -1,26 +1,55 @@
 """``ballplate bench``: speed measured on the machine it runs on, as figures (never asserted in tests).
 
-Every measurement returns a dict of statistics (min / median / p99 / max, plus n and units in the key
-name). The machine stalls for 10-100 ms several times every ten seconds, so maxima contain stalls; the
-servo's period error is reported beside a bare absolute-deadline reference loop measured at the same
-time, and their p99 ratio is the figure that means something.
+Every measurement returns a dict of statistics (``n``, ``min``, ``median``, ``p99``, ``max``; the unit is in
+the key of the figure). The machine stalls for 10-100 ms several times every ten seconds, so maxima contain
+stalls; the servo's period error is reported beside a bare absolute-deadline reference loop measured at the
+same time in another process, and their p99 ratio is the figure that means something.
+
+Figures (see :func:`run_bench`):
+
+* ``zenoh_rtt_us``: bench -> router -> echo process -> router -> bench, 64 B and one 640x480 stereo pair.
+* ``render_ms_per_stereo_pair``: :class:`hil_sim.renderer.StereoRenderer` ``render()`` (both images, noise).
+* ``vision_ms_per_stereo_pair``: :class:`StereoBallTracker` ``process()`` per pair (edge fit in both images,
+  plate-constrained triangulation, Kalman update), ``tracking`` (locked from the previous pair) and
+  ``detection`` (no lock: Hough search, refinement, triangulation, filter initialisation) separately.
+* ``plan_ms``: :func:`ballplate_common.planner.plan` per plan, paper and shortest modes, seeded random
+  start/goal positions (|x|, |y| <= 0.1 m) and random goal orientations.
+* ``servo_period_error_us`` / ``reference_period_error_us`` / ``servo_vs_reference_p99_ratio``: from a realtime
+  run of the full stack (``ballplate run --clock realtime``, pybullet driver): ``|t_k - t_(k-1) - 5 ms|``
+  between consecutive ticks of the servo's own absolute-deadline timer (its ``timing_log``), and of a bare
+  absolute-deadline ``time.sleep`` loop (same re-anchoring rule as the servo's timer) run in a separate
+  process over the same wall-clock window.
+* ``e2e_latency_ms``: same realtime run; from the start of the robot period that captured (rendered and
+  published) a stereo pair to the arrival at the servo's loop of the plate setpoint the high level computed
+  from that pair (all processes log ``time.monotonic()``, which is system-wide on Linux).
+* ``lockstep_rtf``: simulated seconds per wall second of the robot loop in a lockstep run of
+  ``paper-test-1`` (full rendering and vision), pybullet and kinematic drivers.
+
+A figure that cannot be measured is ``{"error": "..."}`` in its place, never a made-up number.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
+import platform
+import signal
 import subprocess
 import sys
 import tempfile
 import textwrap
 import threading
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, TextIO
 
 import numpy as np
 
+PERIOD = 0.005   # s, the servo's nominal period (ServoConfig.rate_hz = 200)
 
+
+# ------------------------------------------------------------------------------------------- statistics
 def stats(samples) -> dict:
     a = np.asarray(list(samples), dtype=float)
     if a.size == 0:
@@ -34,6 +63,98 @@ def stats(samples) -> dict:
     }
 
 
+def period_errors_us(ticks, period: float = PERIOD) -> np.ndarray:
+    """``|t_k - t_(k-1) - period|`` in us for consecutive tick times (s)."""
+    t = np.asarray(ticks, float)
+    return np.abs(np.diff(t) - period) * 1e6
+
+
+def period_figure(ticks, period: float = PERIOD) -> dict:
+    """Statistics of the period errors plus how often a period was lost (gaps over 2 and 10 ms)."""
+    t = np.asarray(ticks, float)
+    d = np.diff(t)
+    out = stats(period_errors_us(t, period))
+    out.update({"gaps_over_2_periods": int(np.sum(d > 2 * period)), "gaps_over_10ms": int(np.sum(d > 0.010)),
+                "window_s": float(t[-1] - t[0]) if t.size > 1 else 0.0})
+    return out
+
+
+def timed(fn: Callable[[], object], n: int, warmup: int = 5) -> list[float]:
+    """Wall time of ``fn()`` in ms, ``n`` times after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _error(exc: BaseException | str) -> dict:
+    text = exc if isinstance(exc, str) else f"{type(exc).__name__}: {exc}"
+    return {"error": " ".join(str(text).split())[:500]}
+
+
+# ------------------------------------------------------------------------------------------- the machine
+def _package_version(*names: str) -> str | None:
+    from importlib import metadata
+
+    for n in names:
+        try:
+            return metadata.version(n)
+        except metadata.PackageNotFoundError:
+            continue
+    return None
+
+
+def machine_info() -> dict:
+    model = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count()
+    mem = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                mem = round(int(line.split()[1]) / 1024**2, 1)
+    except (OSError, ValueError):
+        pass
+    return {
+        "cpu_model": model,
+        "cores": os.cpu_count(),
+        "cores_usable": usable,
+        "memory_gib": mem,
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "packages": {
+            "eclipse-zenoh": _package_version("eclipse-zenoh"),
+            "pybullet": _package_version("pybullet"),
+            "opencv": _package_version("opencv-python-headless", "opencv-python", "opencv-contrib-python"),
+            "numpy": _package_version("numpy"),
+        },
+    }
+
+
+def load_average() -> dict:
+    one, five, fifteen = os.getloadavg()
+    try:
+        up = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        up = None
+    return {"1min": one, "5min": five, "15min": fifteen, "uptime_s": up,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+# ------------------------------------------------------------------------------------------- helper processes
 def _free_endpoint() -> str:
     import socket
 
@@ -66,26 +187,53 @@ _ECHO = textwrap.dedent("""
     sub.undeclare(); pub.undeclare(); s.close()
 """)
 
+_REFERENCE = "import sys; from ballplate.bench import _reference_main; _reference_main(sys.argv[1:])"
+
+# Runs one stack in its own process, exactly as ``ballplate run`` does (Launcher(cfg).run()), plus the
+# bench's per-process config overrides (timing logs). Prints one JSON line with the outcome.
+_LAUNCH = textwrap.dedent("""
+    import json, sys
+    from ballplate.launcher import Launcher
+    from ballplate.scenarios import RunConfig
+    spec = json.loads(open(sys.argv[1]).read())
+    if not spec["figures"]:   # made after the processes stopped: no measured figure depends on them
+        import ballplate.figures
+        ballplate.figures.run_figures = lambda *a, **k: []
+    cfg = RunConfig.build(spec["scenario"], **spec["build"])
+    with open(spec["progress"], "w") as progress:
+        res = Launcher(cfg, overrides=spec["overrides"], progress=progress, tty=False).run()
+    rep = res.report or {}
+    sim = (rep.get("metrics") or {}).get("sim_time")
+    print(json.dumps({"exit_code": res.exit_code, "status": res.status, "end_reason": res.end_reason,
+                      "launcher_wall_s": rep.get("wall_time"),
+                      "sim_s": sim[-1] - sim[0] if isinstance(sim, list) and len(sim) == 2 else None,
+                      "error": (res.error or "").splitlines()[0] if res.error else None}), flush=True)
+""")
+
 
 def _spawn(code: str, *args: str) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, text=True)
     line = p.stdout.readline() if p.stdout else ""
     if line.strip() != "ready":
         p.kill()
+        p.wait()
         raise RuntimeError(f"bench helper process failed to start ({line!r})")
     return p
 
 
 def _stop(*procs: subprocess.Popen) -> None:
     for p in procs:
-        p.terminate()
+        if p.poll() is None:
+            p.terminate()
     for p in procs:
         try:
             p.wait(timeout=10)
         except subprocess.TimeoutExpired:
             p.kill()
+            p.wait()
 
 
+# ------------------------------------------------------------------------------------------- zenoh
 def zenoh_rtt_us(n_small: int, n_image: int) -> dict:
     """Round trip bench -> router -> echo process -> router -> bench, 64 B and one 640x480 stereo pair."""
     import zenoh
@@ -95,9 +243,11 @@ def zenoh_rtt_us(n_small: int, n_image: int) -> dict:
 
     endpoint = _free_endpoint()
     router = _spawn(_ROUTER, endpoint)
-    echo = _spawn(_ECHO, endpoint)
-    session = zenoh.open(BusConfig(connect=[endpoint]).zenoh_config())
+    echo = None
+    session = None
     try:
+        echo = _spawn(_ECHO, endpoint)
+        session = zenoh.open(BusConfig(connect=[endpoint]).zenoh_config())
         got = threading.Event()
         sub = session.declare_subscriber("bench/pong", lambda _s: got.set())
         pub = session.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
@@ -121,38 +271,581 @@ def zenoh_rtt_us(n_small: int, n_image: int) -> dict:
         image = measure(pair, n_image)
         sub.undeclare()
         pub.undeclare()
-        return {"small_64B": stats(small), "stereo_pair_614kB": stats(image)}
+        return {"small_64B": stats(small), f"stereo_pair_{len(pair) // 1000}kB": stats(image)}
     finally:
-        session.close()
-        _stop(echo, router)
+        if session is not None:
+            session.close()
+        _stop(*[p for p in (echo, router) if p is not None])
+
+
+# ------------------------------------------------------------------------------------------- reference loop
+def deadline_ticks(period: float, should_stop: Callable[[], bool], max_duration: float = math.inf) -> list[float]:
+    """A bare absolute-deadline loop (``time.sleep`` to each deadline) with the servo timer's rule: after a
+    stall longer than a period the schedule re-anchors on now (no burst). Returns the tick times
+    (``time.monotonic()``)."""
+    ticks: list[float] = []
+    start = time.monotonic()
+    deadline = start + period
+    while not should_stop():
+        now = time.monotonic()
+        if now < deadline:
+            time.sleep(deadline - now)
+            continue
+        if now - deadline > period:
+            deadline = now
+        deadline += period
+        ticks.append(now)
+        if now - start >= max_duration:
+            break
+    return ticks
 
 
 def reference_loop(period: float, duration: float) -> list[float]:
-    """A bare absolute-deadline loop: |actual period - nominal| in us. The machine's own jitter floor."""
-    errors = []
-    t_next = time.perf_counter() + period
-    last = time.perf_counter()
-    end = last + duration
-    while True:
-        delay = t_next - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        now = time.perf_counter()
-        errors.append(abs((now - last) - period) * 1e6)
-        last = now
-        if now >= end:
-            return errors
-        t_next += period
-        if t_next < now - period:  # after a stall: re-anchor, do not burst (as the servo does)
-            t_next = now + period
+    """The reference loop in this process for ``duration`` s: its period errors in us."""
+    return period_errors_us(deadline_ticks(period, lambda: False, duration), period).tolist()
 
 
-def timed(fn: Callable[[], object], n: int, warmup: int = 5) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        out.append((time.perf_counter() - t0) * 1e3)
+def _reference_main(argv: list[str]) -> None:
+    """``python -c ... PERIOD OUT MAX_S``: tick until SIGTERM (or MAX_S), then write the ticks to OUT."""
+    period, out, max_s = float(argv[0]), argv[1], float(argv[2])
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print("ready", flush=True)
+    ticks = deadline_ticks(period, stop.is_set, max_s)
+    tmp = out + ".tmp"
+    Path(tmp).write_text(json.dumps({"period": period, "ticks": ticks}))
+    os.replace(tmp, out)
+
+
+# ------------------------------------------------------------------------------------------- render, vision
+def bench_scene(n: int, seed: int = 0) -> tuple[Any, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """The robot's stereo calibration and ``n`` scenes of a 50 Hz sequence: the ball rolling on a circle of
+    8 cm radius at ~0.15 m/s (3 mm per frame) on a plate tilting by up to 3 deg, the ball turning as it rolls."""
+    from ballplate_common.params import DEFAULT_PARAMS as P
+    from ballplate_common.plate import plate_rotation, rot_z
+    from ballplate_common.station import StationConfig
+
+    station = StationConfig()
+    calib = station.stereo_rig().build()
+    rng = np.random.default_rng(seed)
+    phase = float(rng.uniform(0, 2 * math.pi))
+    scenes = []
+    for k in range(n):
+        a = phase + 0.0375 * k
+        roll, pitch = math.radians(3) * math.sin(0.7 * a), math.radians(3) * math.cos(0.5 * a)
+        T = np.eye(4)
+        T[:3, :3] = plate_rotation(roll, pitch)
+        T[:3, 3] = station.plate_center
+        xy = 0.08 * np.array([math.cos(a), math.sin(a)])
+        c = T[:3, :3] @ np.array([xy[0], xy[1], P.rho]) + T[:3, 3]
+        R = T[:3, :3] @ rot_z(a) @ plate_rotation(0.3 * a, -0.2 * a)
+        scenes.append((T, c, R))
+    return calib, scenes
+
+
+def render_ms(n: int, seed: int = 0) -> dict:
+    """ms per ``StereoRenderer.render()`` of a 640x480 pair (both views, vignetting and noise)."""
+    from hil_sim.renderer import StereoRenderer
+
+    calib, scenes = bench_scene(n + 5, seed)
+    r = StereoRenderer(calib, seed=seed)
+    it = iter(scenes)
+    out = stats(timed(lambda: r.render(*next(it)), n, warmup=5))
+    out["image"] = f"{calib.left.width}x{calib.left.height}"
     return out
+
+
+def vision_ms(n_tracking: int, n_detection: int, seed: int = 0) -> dict:
+    """ms per ``StereoBallTracker.process()`` (both images, triangulation, filter), tracking and detection.
+
+    Tracking: consecutive pairs of the moving-ball sequence, each tracked from the previous lock; only pairs
+    that were tracked in both images without any Hough re-detection are counted. Detection: the tracker is
+    reset (``restore`` of its initial state, not timed) before each pair, so every pair is found by Hough
+    search + refinement in both images, then triangulated and the filter initialised."""
+    from ballplate_common.params import DEFAULT_PARAMS
+    from ballplate_common.vision.pipeline import StereoBallTracker, VisionConfig
+    from hil_sim.renderer import StereoRenderer
+
+    n = max(n_tracking, n_detection) + 1
+    calib, scenes = bench_scene(n, seed)
+    r = StereoRenderer(calib, seed=seed)
+    pairs = [(r.render(*s), s[0]) for s in scenes]
+    period = 0.02
+
+    tracker = StereoBallTracker(calib, DEFAULT_PARAMS, VisionConfig())
+    fresh = tracker.to_dict()
+    track_ms, lost, redetected = [], 0, 0
+    for k, ((left, right), T) in enumerate(pairs[: n_tracking + 1]):
+        t0 = time.perf_counter()
+        meas = tracker.process(left, right, T, k * period)
+        dt = (time.perf_counter() - t0) * 1e3
+        if k == 0:
+            continue   # the first pair is a detection
+        if meas is None:
+            lost += 1
+        elif meas.reinitialized or not meas.tracking:
+            redetected += 1
+        else:
+            track_ms.append(dt)
+
+    det_ms, det_failed = [], 0
+    for k, ((left, right), T) in enumerate(pairs[:n_detection]):
+        tracker.restore(fresh)
+        t0 = time.perf_counter()
+        meas = tracker.process(left, right, T, k * period)
+        dt = (time.perf_counter() - t0) * 1e3
+        if meas is None or not meas.reinitialized or meas.views != 2:
+            det_failed += 1
+        else:
+            det_ms.append(dt)
+    tracking = stats(track_ms)
+    tracking.update({"lost": lost, "redetected": redetected})
+    detection = stats(det_ms)
+    detection.update({"failed": det_failed})
+    return {"tracking": tracking, "detection": detection, "image": f"{calib.left.width}x{calib.left.height}"}
+
+
+def plan_ms(n: int, seed: int = 0) -> dict:
+    """ms per ``plan()`` in each mode over ``n`` seeded random (start, goal, goal orientation) problems."""
+    from scipy.spatial.transform import Rotation
+
+    from ballplate_common.planner import MODES, PlanningError, plan
+
+    rng = np.random.default_rng(seed)
+    problems = [(rng.uniform(-0.1, 0.1, 2), rng.uniform(-0.1, 0.1, 2),
+                 Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()) for _ in range(n)]
+    out: dict[str, Any] = {"problems": n, "seed": seed}
+    for mode in MODES:
+        ms, failed = [], 0
+        plan(*problems[0], mode=mode)   # warm-up (imports, caches)
+        for start, goal, R in problems:
+            t0 = time.perf_counter()
+            try:
+                plan(start, goal, R, mode=mode)
+            except PlanningError:
+                failed += 1
+                continue
+            ms.append((time.perf_counter() - t0) * 1e3)
+        out[mode] = {**stats(ms), "failed": failed}
+    return out
+
+
+# ------------------------------------------------------------------------------------------- stack runs
+@dataclass
+class StackRun:
+    name: str
+    run_dir: Path
+    outcome: dict[str, Any]          # the launcher's (exit_code, status, end_reason, ...) or {"error": ...}
+    wall_s: float
+    interrupted: bool                # the bench's wall budget ran out: the launcher was sent SIGINT
+
+    def timing(self, process: str) -> dict | None:
+        p = self.run_dir / "bench" / f"{process}.json"
+        try:
+            return json.loads(p.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def log_tail(self, process: str, lines: int = 3) -> str:
+        try:
+            text = (self.run_dir / "logs" / f"{process}.log").read_text(errors="replace")
+        except OSError:
+            return ""
+        return " | ".join(text.strip().splitlines()[-lines:])
+
+    def describe(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.outcome.items() if v is not None}
+        d.update({"bench_wall_s": round(self.wall_s, 2), "stopped_by_bench_budget": self.interrupted,
+                  "run_dir": str(self.run_dir)})
+        return d
+
+
+def run_stack(name: str, scenario: str, build: dict[str, Any], timing_for: tuple[str, ...], runs_dir: Path,
+              wall_budget: float, figures: bool = False) -> StackRun:
+    """One ``ballplate run`` (the launcher in a child process, recording on, as the command does) with timing
+    logs for ``timing_for``; SIGINT (the launcher completes the records) when ``wall_budget`` s have passed.
+    ``figures`` False skips the figures made after the run (seconds of matplotlib, nothing measured)."""
+    run_dir = runs_dir / name
+    (run_dir / "bench").mkdir(parents=True, exist_ok=True)
+    overrides = {p: {"timing_log": str((run_dir / "bench" / f"{p}.json").resolve())} for p in timing_for}
+    spec = {"scenario": scenario, "build": {**build, "out_dir": str(run_dir.resolve())}, "overrides": overrides,
+            "progress": str((run_dir / "bench" / "progress.log").resolve()), "figures": figures}
+    spec_path = run_dir / "bench" / "spec.json"
+    spec_path.write_text(json.dumps(spec, indent=2))
+    t0 = time.monotonic()
+    p = subprocess.Popen([sys.executable, "-c", _LAUNCH, str(spec_path)], stdout=subprocess.PIPE,
+                         stderr=open(run_dir / "bench" / "launcher.stderr", "wb"), text=True)
+    interrupted = False
+    try:
+        out, _ = p.communicate(timeout=max(1.0, wall_budget))
+    except subprocess.TimeoutExpired:
+        interrupted = True
+        p.send_signal(signal.SIGINT)
+        try:
+            out, _ = p.communicate(timeout=45)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, _ = p.communicate()
+    wall = time.monotonic() - t0
+    outcome: dict[str, Any]
+    try:
+        outcome = json.loads((out or "").strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        outcome = {"error": f"launcher exited {p.returncode} without an outcome "
+                            f"(see {run_dir / 'bench' / 'launcher.stderr'})"}
+    return StackRun(name, run_dir, outcome, wall, interrupted)
+
+
+def _window(run: StackRun) -> tuple[float, float] | None:
+    """(first, last) period start of a published stereo pair: when the whole stack was running."""
+    robot = run.timing("robot")
+    if not robot or len(robot.get("frames", [])) < 2:
+        return None
+    t = [f[1] for f in robot["frames"]]
+    return min(t), max(t)
+
+
+def _clip(ticks: list[float], lo: float, hi: float) -> list[float]:
+    return [t for t in ticks if lo <= t <= hi]
+
+
+def period_figure_segments(segments: list[list[float]], period: float = PERIOD) -> dict:
+    """:func:`period_figure` over several separate tick sequences (no period across two of them)."""
+    segs = [np.asarray(t, float) for t in segments if len(t) >= 2]
+    if not segs:
+        return {"n": 0}
+    errs = np.concatenate([period_errors_us(t, period) for t in segs])
+    d = np.concatenate([np.diff(t) for t in segs])
+    out = stats(errs)
+    out.update({"gaps_over_2_periods": int(np.sum(d > 2 * period)), "gaps_over_10ms": int(np.sum(d > 0.010)),
+                "window_s": float(sum(t[-1] - t[0] for t in segs))})
+    return out
+
+
+def _why(run: StackRun) -> str:
+    return run.outcome.get("error") or f"{run.outcome.get('status')}: {run.outcome.get('end_reason')}"
+
+
+def realtime_figures(duration: float, runs_dir: Path, wall_budget: float, scenario: str = "regulation",
+                     max_runs: int = 4) -> dict:
+    """Servo and reference period errors, their p99 ratio, and the end-to-end latency from realtime runs of
+    the full stack (``duration`` s of bus clock in all), with the reference loop running in its own process
+    throughout. A run that ends early because the ball left the plate (realtime control under load) is
+    followed by another while the wall budget lasts; every figure is taken within each run's own window
+    (robot streaming), never across two runs."""
+    ref_out = runs_dir / "reference_ticks.json"
+    reference = subprocess.Popen([sys.executable, "-c", _REFERENCE, str(PERIOD), str(ref_out),
+                                  str(wall_budget + 120)], stdout=subprocess.PIPE, text=True)
+    line = reference.stdout.readline() if reference.stdout else ""
+    runs: list[StackRun] = []
+    try:
+        if line.strip() != "ready":
+            raise RuntimeError(f"reference loop process failed to start ({line!r})")
+        t_end = time.monotonic() + wall_budget
+        sim_total = 0.0
+        while len(runs) < max_runs:
+            left = t_end - time.monotonic()
+            if runs and left < 15.0:
+                break
+            run = run_stack(f"realtime-{len(runs) + 1}", scenario,
+                            {"clock": "realtime", "driver": "pybullet", "duration": max(duration - sim_total, 1.0)},
+                            ("robot", "servo", "high-level"), runs_dir, left)
+            runs.append(run)
+            sim_total += float(run.outcome.get("sim_s") or 0.0)
+            if run.interrupted or sim_total >= duration - 0.5 or "left the plate" not in str(run.outcome.get("end_reason")):
+                break
+    finally:
+        _stop(reference)
+    out: dict[str, Any] = {"realtime_runs": {"scenario": scenario, "driver": "pybullet", "clock": "realtime",
+                                             "recording": True, "runs": [r.describe() for r in runs]}}
+    try:
+        ref_ticks = json.loads(ref_out.read_text())["ticks"]
+    except (OSError, ValueError, KeyError) as exc:
+        ref_ticks = None
+        out["reference_period_error_us"] = _error(f"no reference ticks ({exc})")
+
+    # ---- servo vs reference, each run's common window
+    servo_segs, ref_segs, problems = [], [], []
+    for run in runs:
+        servo = run.timing("servo")
+        if servo is None or len(servo.get("ticks", [])) < 3:
+            problems.append(f"{run.name}: the servo wrote no tick log ({_why(run)}; servo log: "
+                            f"{run.log_tail('servo')})")
+            continue
+        lo, hi = servo["ticks"][0], servo["ticks"][-1]
+        window = _window(run)
+        if window is not None:
+            lo, hi = max(lo, window[0]), min(hi, window[1])
+        if ref_ticks is not None:
+            lo, hi = max(lo, ref_ticks[0]), min(hi, ref_ticks[-1])
+            ref_segs.append(_clip(ref_ticks, lo, hi))
+        servo_segs.append(_clip(servo["ticks"], lo, hi))
+    sf = period_figure_segments(servo_segs)
+    if sf["n"] == 0:
+        out["servo_period_error_us"] = _error("; ".join(problems) or "no servo ticks in any run's window")
+    else:
+        out["servo_period_error_us"] = {**sf, "window": "robot streaming and reference running", "runs": len(servo_segs)}
+    if ref_ticks is not None:
+        rf = period_figure_segments(ref_segs) if ref_segs else period_figure(ref_ticks)
+        out["reference_period_error_us"] = rf if rf["n"] else _error("no reference ticks in the runs' windows")
+    so, ro = out["servo_period_error_us"], out["reference_period_error_us"]
+    if "p99" in so and "p99" in ro and ro["p99"] > 0:
+        out["servo_vs_reference_p99_ratio"] = so["p99"] / ro["p99"]
+    else:
+        out["servo_vs_reference_p99_ratio"] = _error("needs both period figures")
+
+    # ---- end to end
+    out["e2e_latency_ms"] = e2e_figure(runs)
+    return out
+
+
+def e2e_samples(run: StackRun) -> dict[str, Any] | str:
+    """One run's capture -> servo samples (ms) from the three timing logs, or why there are none.
+
+    Joins: robot (published image stamp, its period's start, after publishing) with the high level (image
+    stamp, frame start, after the setpoint's put, setpoint seq) on the image stamp, and that with the servo
+    (setpoint seq, arrival at its loop) on the seq. Components: ``render`` (period start -> pair published),
+    ``to_hl`` (period start -> high-level frame start: render, transport, waiting behind the previous frame),
+    ``in_hl`` (the frame: vision, filter, control, publish), ``to_servo`` (put -> dequeued by the servo),
+    ``to_tick`` (period start -> the first servo tick after the arrival, which can use the setpoint)."""
+    robot, hl, servo = run.timing("robot"), run.timing("high-level"), run.timing("servo")
+    missing = [n for n, d in (("robot", robot), ("high-level", hl), ("servo", servo)) if d is None]
+    if missing:
+        return f"{run.name}: no timing log from {', '.join(missing)} ({_why(run)})"
+    key = lambda s: round(float(s), 6)   # noqa: E731  image stamps (driver clock) as join keys
+    captured = {key(f[0]): (f[1], f[2]) for f in robot["frames"]}
+    arrivals: dict[int, float] = {}
+    for seq, _stamp, t in servo["setpoints"]:
+        arrivals.setdefault(int(seq), float(t))
+    ticks = np.asarray(servo["ticks"], float)
+    out: dict[str, Any] = {k: [] for k in ("e2e", "to_tick", "render", "to_hl", "in_hl", "to_servo")}
+    out.update(published=len(captured), from_images=len(hl["frames"]), at_servo=len(arrivals))
+    for img_stamp, start_t, done_t, seq, _sp_stamp in hl["frames"]:
+        cap = captured.get(key(img_stamp))
+        arr = arrivals.get(int(seq))
+        if cap is None or arr is None:
+            continue
+        t_cap, t_pub = cap
+        out["e2e"].append((arr - t_cap) * 1e3)
+        out["render"].append((t_pub - t_cap) * 1e3)
+        out["to_hl"].append((start_t - t_cap) * 1e3)
+        out["in_hl"].append((done_t - start_t) * 1e3)
+        out["to_servo"].append((arr - done_t) * 1e3)
+        i = int(np.searchsorted(ticks, arr, side="right"))
+        if i < ticks.size:
+            out["to_tick"].append((ticks[i] - t_cap) * 1e3)
+    return out
+
+
+def e2e_figure(runs: list[StackRun]) -> dict:
+    """Capture (start of the robot period that rendered and published the pair) -> arrival at the servo's loop
+    of the setpoint computed from that pair; pooled over ``runs``."""
+    pooled: dict[str, list[float]] = {k: [] for k in ("e2e", "to_tick", "render", "to_hl", "in_hl", "to_servo")}
+    published = 0
+    why: list[str] = []
+    for run in runs:
+        s = e2e_samples(run)
+        if isinstance(s, str):
+            why.append(s)
+            continue
+        if not s["e2e"]:
+            why.append(f"{run.name}: no stereo pair could be followed to a setpoint at the servo ({s['published']} "
+                       f"pairs published, {s['from_images']} setpoints from images, {s['at_servo']} at the servo)")
+        published += s["published"]
+        for k in pooled:
+            pooled[k].extend(s[k])
+    if not pooled["e2e"]:
+        return _error("; ".join(why) or "no realtime run")
+    out = stats(pooled["e2e"])
+    out.update({
+        "pairs_published": published,
+        "pairs_with_setpoint_at_servo": len(pooled["e2e"]),
+        "components_median_ms": {
+            "render_and_publish": float(np.median(pooled["render"])),
+            "capture_to_high_level": float(np.median(pooled["to_hl"])),
+            "high_level_frame": float(np.median(pooled["in_hl"])),
+            "high_level_to_servo": float(np.median(pooled["to_servo"])),
+        },
+        "to_first_servo_tick_ms": stats(pooled["to_tick"]),
+    })
+    if why:
+        out["notes"] = why
+    return out
+
+
+def lockstep_rtf(driver: str, duration: float, runs_dir: Path, wall_budget: float) -> dict:
+    """Simulated s per wall s of the robot loop (first to last stereo pair) in a lockstep paper-test-1 run."""
+    run = run_stack(f"lockstep-{driver}", "paper-test-1", {"clock": "lockstep", "driver": driver,
+                                                          "duration": duration}, ("robot",), runs_dir, wall_budget)
+    robot = run.timing("robot")
+    desc = run.describe()
+    if not robot or len(robot.get("frames", [])) < 2:
+        why = run.outcome.get("error") or f"{run.outcome.get('status')}: {run.outcome.get('end_reason')}"
+        return {**_error(f"no robot timing log ({why}; robot log: {run.log_tail('robot')})"), "run": desc}
+    f = robot["frames"]
+    sim = f[-1][0] - f[0][0]
+    wall = f[-1][1] - f[0][1]
+    out = {"rtf": sim / wall if wall > 0 else None, "sim_s": sim, "wall_s": wall, "stereo_pairs": len(f)}
+    lw, ls = run.outcome.get("launcher_wall_s"), run.outcome.get("sim_s")
+    if lw and ls:
+        out["rtf_including_startup_and_teardown"] = ls / lw
+    out["run"] = desc
+    return out
+
+
+# ------------------------------------------------------------------------------------------- the bench
+@dataclass(frozen=True)
+class BenchPlan:
+    """Sample counts and run lengths; ``budget_s`` caps the whole bench's wall time."""
+
+    rtt_small: int = 2000
+    rtt_image: int = 200
+    render: int = 200
+    vision_tracking: int = 200
+    vision_detection: int = 50
+    plans: int = 30
+    realtime_s: float = 60.0           # simulated (bus-clock) s of the realtime run
+    realtime_wall_s: float = 110.0     # its wall cap
+    lockstep_s: float = 30.0           # cap of simulated s per lockstep run (ends earlier when done)
+    lockstep_wall_s: float = 70.0      # wall cap per lockstep run
+    budget_s: float = 290.0
+
+
+FULL = BenchPlan()
+QUICK = BenchPlan(rtt_small=300, rtt_image=30, render=30, vision_tracking=30, vision_detection=8, plans=5,
+                  realtime_s=6.0, realtime_wall_s=19.0, lockstep_s=2.5, lockstep_wall_s=16.0, budget_s=58.0)
+
+
+def run_bench(quick: bool = False, runs_dir: str | Path | None = None,
+              progress: TextIO | None = None, plan: BenchPlan | None = None) -> dict:
+    """Every figure, as one JSON-serialisable dict. ``runs_dir``: keep the stack runs there (default: a
+    temporary directory, removed)."""
+    plan = plan or (QUICK if quick else FULL)
+    t_start = time.monotonic()
+    deadline = t_start + plan.budget_s
+    say = (lambda msg: (progress.write(f"bench: {msg}\n"), progress.flush())) if progress else (lambda msg: None)
+    result: dict[str, Any] = {
+        "bench": {"version": 1, "mode": "quick" if quick else "full", "plan": asdict(plan)},
+        "machine": machine_info(),
+        "load_average": {"start": load_average()},
+    }
+
+    def figure(name: str, fn: Callable[[], Any]) -> Any:
+        say(f"{name} ...")
+        t0 = time.monotonic()
+        try:
+            value = fn()
+        except Exception as exc:   # a figure that fails is reported in its place; the others still run
+            value = _error(exc)
+        say(f"{name} done in {time.monotonic() - t0:.1f} s")
+        return value
+
+    result["render_ms_per_stereo_pair"] = figure("render", lambda: render_ms(plan.render))
+    result["vision_ms_per_stereo_pair"] = figure("vision", lambda: vision_ms(plan.vision_tracking,
+                                                                            plan.vision_detection))
+    result["plan_ms"] = figure("plan", lambda: plan_ms(plan.plans))
+    result["zenoh_rtt_us"] = figure("zenoh rtt", lambda: zenoh_rtt_us(plan.rtt_small, plan.rtt_image))
+
+    tmp = None
+    if runs_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ballplate-bench-")
+        base = Path(tmp.name)
+    else:
+        base = Path(runs_dir)
+        base.mkdir(parents=True, exist_ok=True)
+    try:
+        def remaining(reserve: float) -> float:
+            return deadline - time.monotonic() - reserve
+
+        # stage walls: realtime, then two lockstep runs (each needs ~10 s of start-up and teardown on top)
+        rt_wall = min(plan.realtime_wall_s, remaining(2 * plan.lockstep_wall_s + 10))
+        rt = figure("realtime stack (servo, reference, e2e)",
+                    lambda: realtime_figures(plan.realtime_s, base, rt_wall))
+        if "error" in rt:
+            rt = {k: rt for k in ("servo_period_error_us", "reference_period_error_us",
+                                  "servo_vs_reference_p99_ratio", "e2e_latency_ms")}
+        result.update(rt)
+        rtf: dict[str, Any] = {"scenario": "paper-test-1", "clock": "lockstep", "recording": True}
+        for i, driver in enumerate(("pybullet", "kinematic")):
+            wall = min(plan.lockstep_wall_s, remaining((1 - i) * plan.lockstep_wall_s + 8))
+            if wall < 8:
+                rtf[driver] = _error(f"skipped: the bench's {plan.budget_s:.0f} s budget is used up")
+                continue
+            rtf[driver] = figure(f"lockstep rtf ({driver})",
+                                 lambda: lockstep_rtf(driver, plan.lockstep_s, base, wall))
+        result["lockstep_rtf"] = rtf
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    result["load_average"]["end"] = load_average()
+    result["bench"]["wall_s"] = round(time.monotonic() - t_start, 1)
+    if runs_dir is not None:
+        result["bench"]["runs_dir"] = str(Path(runs_dir).resolve())
+    return _json_safe(result)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, (np.floating, np.integer)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+# ------------------------------------------------------------------------------------------- text output
+def _fmt_stats(d: Any) -> str:
+    if not isinstance(d, dict):
+        return str(d)
+    if "error" in d:
+        return f"ERROR: {d['error']}"
+    if "median" not in d:
+        return "n/a"
+    return (f"min {d['min']:.3g}  median {d['median']:.3g}  p99 {d['p99']:.3g}  max {d['max']:.3g}  "
+            f"(n={d['n']})")
+
+
+def summary_lines(r: dict) -> list[str]:
+    m = r.get("machine", {})
+    la = r.get("load_average", {})
+    lines = [f"machine: {m.get('cpu_model')}, {m.get('cores')} cores, python {m.get('python')}, "
+             + ", ".join(f"{k} {v}" for k, v in (m.get("packages") or {}).items()),
+             "load average: start " + " ".join(f"{la.get('start', {}).get(k, float('nan')):.2f}"
+                                               for k in ("1min", "5min", "15min"))
+             + "  end " + " ".join(f"{la.get('end', {}).get(k, float('nan')):.2f}"
+                                   for k in ("1min", "5min", "15min"))]
+    z = r.get("zenoh_rtt_us", {})
+    if "error" in z:
+        lines.append(f"zenoh rtt [us]: {_fmt_stats(z)}")
+    else:
+        for k, v in z.items():
+            lines.append(f"zenoh rtt {k} [us]: {_fmt_stats(v)}")
+    lines.append(f"servo period error [us]: {_fmt_stats(r.get('servo_period_error_us'))}")
+    lines.append(f"reference period error [us]: {_fmt_stats(r.get('reference_period_error_us'))}")
+    ratio = r.get("servo_vs_reference_p99_ratio")
+    lines.append(f"servo/reference p99: {ratio:.2f}" if isinstance(ratio, (int, float))
+                 else f"servo/reference p99: {_fmt_stats(ratio)}")
+    lines.append(f"render [ms/pair]: {_fmt_stats(r.get('render_ms_per_stereo_pair'))}")
+    v = r.get("vision_ms_per_stereo_pair", {})
+    if "error" in v:
+        lines.append(f"vision [ms/pair]: {_fmt_stats(v)}")
+    else:
+        lines.append(f"vision tracking [ms/pair]: {_fmt_stats(v.get('tracking'))}")
+        lines.append(f"vision detection [ms/pair]: {_fmt_stats(v.get('detection'))}")
+    lines.append(f"e2e capture -> servo [ms]: {_fmt_stats(r.get('e2e_latency_ms'))}")
+    for drv, d in (r.get("lockstep_rtf") or {}).items():
+        if isinstance(d, dict):
+            lines.append(f"lockstep rtf {drv}: " + (f"ERROR: {d['error']}" if "error" in d else
+                                                    f"{d['rtf']:.2f} ({d['sim_s']:.1f} sim s in {d['wall_s']:.1f} s)"))
+    p = r.get("plan_ms", {})
+    if "error" in p:
+        lines.append(f"plan [ms]: {_fmt_stats(p)}")
+    else:
+        for mode in ("paper", "shortest"):
+            lines.append(f"plan {mode} [ms]: {_fmt_stats(p.get(mode))}")
+    lines.append(f"bench wall time: {r.get('bench', {}).get('wall_s')} s")
+    return lines

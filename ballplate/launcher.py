@@ -36,7 +36,7 @@ from ballplate_common import keys
 from ballplate_common import messages as msgs
 from ballplate_common.params import DEFAULT_PARAMS as PARAMS
 
-from . import figures, report
+from . import faults, figures, report, security
 from .bus import BusConfig, Event, Node, open_router
 from .recorder import Recorder
 from .scenarios import SCENARIOS, RunConfig
@@ -48,6 +48,7 @@ STOP_ORDER_LOCKSTEP = ("robot", "high-level", "servo")   # freeze the simulated 
 STOP_ORDER_REALTIME = ("high-level", "servo", "robot")   # controller, then the servo levels the plate, then the driver
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+_CREDENTIALS = ("BALLPLATE_ZENOH_USER", "BALLPLATE_ZENOH_PASSWORD")   # never inherited: per identity only
 
 # Runs in the child before the service: die with the launcher (PR_SET_PDEATHSIG = 1), then become the service.
 _EXEC_WITH_PDEATHSIG = (
@@ -77,13 +78,14 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def open_loopback_router(attempts: int = 5) -> tuple[zenoh.Session, str]:
-    """A router on a free loopback port (retried: the port may be taken between probing and listening)."""
+def open_loopback_router(attempts: int = 5, config_file: str | None = None) -> tuple[zenoh.Session, str]:
+    """A router on a free loopback port (retried: the port may be taken between probing and listening).
+    ``config_file``: a Zenoh config (e.g. the secured one of :func:`ballplate.security.write_secure_config`)."""
     last: Exception | None = None
     for _ in range(attempts):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         try:
-            return open_router([endpoint]), endpoint
+            return open_router([endpoint], config_file), endpoint
         except zenoh.ZError as exc:
             last = exc
     raise RuntimeError(f"cannot open a Zenoh router on loopback: {last}")
@@ -111,6 +113,7 @@ class ChildSpec:
     config: dict[str, Any]
     node: str | None = None
     argv: list[str] | None = None
+    prefix: list[str] | None = None   # put before the command, e.g. to run it in a network namespace (netns_run)
 
 
 class ChildProcess:
@@ -130,6 +133,8 @@ class ChildProcess:
                                   "--config", str(self.config_path)]
         if argv[0] == sys.executable:   # python children: exec through the parent-death wrapper
             argv = [sys.executable, "-c", _EXEC_WITH_PDEATHSIG, str(os.getpid()), *argv[1:]]
+        if self.spec.prefix:            # must exec the command (same pid), as `ip netns exec` and `env` do
+            argv = [*self.spec.prefix, *argv]
         with self.log_path.open("ab") as logf:
             self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
                                           env=self._env, process_group=0, close_fds=True)
@@ -177,8 +182,14 @@ class ChildProcess:
 class Stack:
     """The router and the processes of one run: start them, watch them, stop them in order."""
 
-    def __init__(self, run_dir: str | Path, children: Iterable[ChildSpec], env: dict[str, str] | None = None):
+    def __init__(self, run_dir: str | Path, children: Iterable[ChildSpec], env: dict[str, str] | None = None,
+                 listen: str | None = None, secure: "bool | security.SecureStack" = False):
         self.run_dir = Path(run_dir)
+        self._listen = listen   # router endpoint, e.g. tcp/0.0.0.0:7447 (default: a free loopback port)
+        # access control (issue #6): True generates <run_dir>/secure/ (ballplate.security); a SecureStack is used
+        # as given (e.g. with extra identities). Each child then authenticates as its node name.
+        self._secure_opt = secure
+        self.secure: security.SecureStack | None = secure if isinstance(secure, security.SecureStack) else None
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         self._extra_env = dict(env or {})
@@ -188,22 +199,47 @@ class Stack:
         self.endpoint: str | None = None
 
     def open_router(self) -> str:
-        self.router, self.endpoint = open_loopback_router()
-        log.info("router listening on %s", self.endpoint)
+        if self._secure_opt is True and self.secure is None:
+            self.secure = security.write_secure_config(self.run_dir / "secure")
+        zconf = str(self.secure.router_config_file) if self.secure is not None else None
+        if self._listen:
+            self.router = open_router([self._listen], zconf)
+            self.endpoint = self._listen.replace("/0.0.0.0:", "/127.0.0.1:")
+        else:
+            self.router, self.endpoint = open_loopback_router(config_file=zconf)
+        log.info("router listening on %s%s", self.endpoint, " (secured)" if self.secure is not None else "")
         return self.endpoint
 
-    def bus_config(self) -> BusConfig:
+    def bus_config(self, identity: str = "launcher") -> BusConfig:
+        """The launcher's own bus settings: authenticated as ``identity`` on a secured stack, without any
+        credentials otherwise (a client with credentials cannot join a router without usrpwd auth)."""
         assert self.endpoint, "open_router() first"
-        return BusConfig.from_env(connect=[self.endpoint])
+        cfg = BusConfig.from_env(connect=[self.endpoint])
+        cfg.username = cfg.password = None
+        if self.secure is not None:
+            e = self.secure.env(identity)
+            cfg.username, cfg.password = e["BALLPLATE_ZENOH_USER"], e["BALLPLATE_ZENOH_PASSWORD"]
+        return cfg
+
+    def child_env(self, spec: ChildSpec) -> dict[str, str]:
+        """A child's environment: the router's endpoint and, on a secured stack, its node's credentials only."""
+        env = {k: v for k, v in os.environ.items() if k not in _CREDENTIALS}
+        env.update({"BALLPLATE_ZENOH_CONNECT": self.endpoint or "", "PYTHONUNBUFFERED": "1"})
+        env.update(self._extra_env)
+        if self.secure is not None:
+            node = spec.node or spec.name
+            try:
+                env.update(self.secure.env(node))
+            except KeyError:
+                raise LaunchError(spec.name, f"secured stack: no identity {node!r} "
+                                             f"(known: {', '.join(sorted(self.secure.passwords))})") from None
+        return env
 
     def spawn(self) -> None:
         assert self.endpoint, "open_router() first"
-        env = dict(os.environ)
-        env.update({"BALLPLATE_ZENOH_CONNECT": self.endpoint, "PYTHONUNBUFFERED": "1"})
-        env.update(self._extra_env)
         order = {n: i for i, n in enumerate(START_ORDER)}
         for spec in sorted(self._specs, key=lambda s: order.get(s.name, -1)):
-            child = ChildProcess(spec, self.run_dir, env)
+            child = ChildProcess(spec, self.run_dir, self.child_env(spec))
             self.children[spec.name] = child
             child.start()
 
@@ -277,8 +313,11 @@ class Monitor:
         self.status: msgs.HighLevelStatus | None = None
         self.servo: msgs.ServoStatus | None = None
         self.lifecycle: dict[str, msgs.LifecycleState] = {}
+        # Times here are the simulated driver's (``t`` of ground_truth.csv): the ground truth's sim_time. Other
+        # stamps are the bus clock (realtime: the monotonic clock), mapped through the latest ground truth.
         self.first_stamp: float | None = None
         self.last_stamp: float | None = None
+        self._gt_clock: tuple[float, float] | None = None   # (bus stamp, simulated time) of the latest ground truth
         self.done_at: float | None = None
         self.off_plate_at: float | None = None   # the ball fell: its centre beyond the plate edge or below the top
         self.events: list[dict[str, Any]] = []
@@ -319,19 +358,21 @@ class Monitor:
         m = ev.msg
         with self._lock:
             if isinstance(m, msgs.GroundTruth):
+                t = m.driver_time
                 if self.first_stamp is None:
-                    self.first_stamp = m.stamp
-                self.last_stamp = m.stamp
+                    self.first_stamp = t
+                self.last_stamp = t
+                self._gt_clock = (m.stamp, t)
                 x, y, z = m.position
                 if self.off_plate_at is None and (max(abs(x), abs(y)) > PARAMS.plate_half or z < PARAMS.rho / 2):
-                    self.off_plate_at = m.stamp
+                    self.off_plate_at = t
                     self._event("ball_off_plate", f"ball left the plate at ({x:.3f}, {y:.3f}, {z:.3f}) m")
             elif isinstance(m, msgs.HighLevelStatus):
                 if self.status is None or self.status.phase != m.phase:
                     self._event("phase", m.phase + (f": {m.detail}" if m.detail else ""))
                 self.status = m
                 if m.done and self.done_at is None:
-                    self.done_at = m.stamp
+                    self.done_at = self._sim_time(m.stamp)
                     self._event("done", "high level reports the maneuver finished")
             elif isinstance(m, msgs.ServoStatus):
                 if m.watchdog_tripped and not self._watchdog:
@@ -343,6 +384,13 @@ class Monitor:
                 if prev is None or prev.state != m.state:
                     self._event("lifecycle", f"{m.node} {m.state}" + (f": {m.detail}" if m.detail else ""))
                 self.lifecycle[m.node] = m
+
+    def _sim_time(self, stamp: float) -> float:
+        """A bus stamp as simulated time (identity in lockstep; realtime: through the latest ground truth)."""
+        if self._gt_clock is None:
+            return stamp
+        bus, sim = self._gt_clock
+        return max(0.0, sim + (stamp - bus))
 
     def alive_nodes(self) -> set[str]:
         with self._lock:
@@ -473,7 +521,8 @@ class Launcher:
     def __init__(self, cfg: RunConfig, *, forever: bool = False, progress: TextIO | None = None,
                  overrides: dict[str, dict[str, Any]] | None = None, children: list[ChildSpec] | None = None,
                  startup_timeout: float = 120.0, grace: float = 10.0, record: bool = True,
-                 tty: bool | None = None):
+                 tty: bool | None = None, router_listen: str | None = None,
+                 secure: "bool | security.SecureStack" = False):
         self.cfg = cfg
         self.forever = forever
         self.run_dir = Path(cfg.out_dir) if cfg.out_dir else default_run_dir(cfg.scenario)
@@ -482,11 +531,15 @@ class Launcher:
         self.startup_timeout, self.grace, self.record = startup_timeout, grace, record
         self._children = children
         self._overrides = overrides or {}
+        self.router_listen = router_listen
+        self.secure = secure      # True / a SecureStack: user/password auth + access control (Stack)
 
     def child_specs(self) -> list[ChildSpec]:
         if self._children is not None:
             return self._children
         configs = self.cfg.process_configs(str(self.run_dir.resolve()))
+        for name, extra in faults.launcher_overrides(self.cfg.faults, self.run_dir.resolve()).items():
+            configs[name] = {**configs[name], **extra}   # stats files; sim-only fault schedules (robot)
         for name, extra in self._overrides.items():
             configs[name] = {**configs[name], **extra}
         return [ChildSpec(name, conf) for name, conf in configs.items()]
@@ -511,10 +564,11 @@ class Launcher:
     def _run(self) -> RunResult:
         (self.run_dir / "run.json").write_text(json.dumps(self.cfg.as_dict(), indent=2) + "\n")
         wall0 = time.monotonic()
-        stack = Stack(self.run_dir, self.child_specs())
+        stack = Stack(self.run_dir, self.child_specs(), listen=self.router_listen, secure=self.secure)
         mon = Monitor()
         node: Node | None = None
         recorder: Recorder | None = None
+        injector: faults.FaultInjector | None = None
         status, end_reason, end_time, error = "failed", "", None, None
         with _Signals() as sig:
             try:
@@ -524,13 +578,15 @@ class Launcher:
                 if self.record:
                     recorder = Recorder(self.run_dir, image_every=25 if self.forever else 10)
                     recorder.attach(node)
+                injector = faults.FaultInjector(self.cfg.faults, self.cfg.clock, stack, mon, stack.bus_config())
+                injector.start()              # lockstep: a clock participant before the robot ticks
                 stack.spawn()
                 up = stack.wait_up(mon.alive_nodes, self.startup_timeout, sig.stop,
                                    on_wait=lambda missing: self.progress.show(
                                        f"starting: waiting for {', '.join(missing)}", "start"),
                                    check=lambda: self._check_lifecycle(mon, stack))
                 if up:
-                    status, end_reason, end_time = self._watch(stack, mon, sig)
+                    status, end_reason, end_time = self._watch(stack, mon, sig, injector)
                 else:
                     status, end_reason = "interrupted", f"{sig.received} during start-up"
             except LaunchError as exc:
@@ -543,16 +599,26 @@ class Launcher:
                 self.progress.finish()
                 if status == "interrupted" or sig.stop.is_set():
                     print(f"stopping ({sig.received or 'signal'}): completing the records ...", file=self.progress.stream)
+                if injector is not None:
+                    injector.release()        # first: a SIGSTOPped process gets its SIGCONT
                 order = STOP_ORDER_REALTIME if self.cfg.clock == "realtime" else STOP_ORDER_LOCKSTEP
                 stack.stop(order, self.grace, sig.hurry)
+                if injector is not None:
+                    injector.close()
                 if recorder is not None:
                     recorder.close()
                 counters = mon.counters()
                 if node is not None:
+                    counters.setdefault("launcher", {})["subscriptions"] = faults.node_subscriptions(node)
                     node.close()
                 stack.close_router()
         if self.forever and status == "interrupted":
             status = "stopped"
+        counters = faults.merge_counters(counters, self.run_dir, injector)
+        fault_records = None
+        if injector is not None and injector.active:
+            fault_records, status, end_reason = injector.finish(self.run_dir, end_time, status, end_reason,
+                                                                self.cfg.as_dict())
         figs: list[Path] = []
         try:
             figs = figures.run_figures(self.run_dir, self.cfg.as_dict(), end_time=end_time)
@@ -567,10 +633,13 @@ class Launcher:
                                  "recording": recorder.stats() if recorder is not None else None}
         if error:
             extra["error"] = error
+        if fault_records is not None:
+            extra["faults"] = fault_records
         rep = report.write_report(self.run_dir, self.cfg.as_dict(), status=status, end_reason=end_reason,
                                   end_time=end_time, counters=counters, events=mon.events,
                                   processes=stack.describe(), extra=extra, paper=sc.paper or None)
-        code = {"completed": EXIT_OK, "stopped": EXIT_OK, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
+        code = {"completed": EXIT_OK, "stopped": EXIT_OK, "safe-stop": EXIT_OK,
+                "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
         return RunResult(self.run_dir, code, status, end_reason, rep, figs, error)
 
     def _check_lifecycle(self, mon: Monitor, stack: Stack) -> None:
@@ -581,12 +650,13 @@ class Launcher:
             raise LaunchError(name, f"lifecycle error: {bad.detail or 'no detail'}",
                               child.log_path if child else None, child.tail() if child else "")
 
-    def _watch(self, stack: Stack, mon: Monitor, sig: _Signals) -> tuple[str, str, float | None]:
+    def _watch(self, stack: Stack, mon: Monitor, sig: _Signals,
+               injector: "faults.FaultInjector | None" = None) -> tuple[str, str, float | None]:
         """Until the run is over: (status, end reason, end time on the bus clock or None)."""
         while True:
             if sig.stop.is_set():
                 return "interrupted", f"{sig.received}", None
-            dead = stack.exited()
+            dead = [c for c in stack.exited() if injector is None or not injector.expected_dead(c)]
             if dead:
                 raise stack.failure(dead[0], "during the run")
             self._check_lifecycle(mon, stack)
@@ -596,6 +666,9 @@ class Launcher:
             if not self.forever:
                 if self.cfg.end_on_done and mon.done_at is not None:
                     return "completed", f"high level done at t={mon.done_at - (mon.first_stamp or 0):.2f} s", mon.done_at
+                end = injector.end_rule(mon) if injector is not None else None
+                if end is not None:           # a fault run over by the rules of ballplate.faults
+                    return end
                 if mon.elapsed >= self.cfg.duration:
                     t_end = (mon.first_stamp or 0.0) + self.cfg.duration
                     reason = ("duration reached" if not self.cfg.end_on_done
@@ -634,6 +707,11 @@ def summary_lines(res: RunResult) -> list[str]:
         lines.append(f"  ball stayed on plate   {'yes' if m['ball_on_plate'] else 'NO'}")
     for note in m.get("notes", []):
         lines.append(f"  note: {note}")
+    for f in rep.get("faults", []) or []:
+        if isinstance(f, dict) and "outcome" in f:
+            o = f["outcome"]
+            when = f"t={f['t_injected']:.3f} s" if f.get("t_injected") is not None else "not injected"
+            lines.append(f"  fault {f.get('spec')}: {when}" + (f"; {o['verdict']}" if o.get("verdict") else ""))
     if res.status == "failed":
         lines.append(f"  logs: {res.run_dir / 'logs'}/")
     lines.append(f"  report: {res.run_dir / 'report.json'}")

@@ -28,6 +28,13 @@ SERVICES: tuple[str, ...] = ("robot", "servo", "high-level")
 
 IDENTITY: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 DEFAULT_CAP = 120.0   # s of simulated time a re-orientation run may take before the launcher ends it
+# The servo's watchdog in realtime runs (its default, 0.1 s, stays for lockstep, where time is simulated and a
+# setpoint is due every 20 ms exactly). In realtime the gap between two setpoints is a frame's work (median
+# ~6-10 ms, p99 ~46-66 ms, max ~100 ms on this 2-core machine) plus the wait for the next pair (<= 20 ms) plus
+# the machine's stalls (43-78 ms at least once every 10 s, /work/shared/FACTS.md), which can hit the robot,
+# the high level or the servo: ~200 ms in the worst case seen, so 0.1 s tripped 4 times in one Test 1 run.
+# 0.3 s keeps a margin over that and still levels the plate within a third of a second of a dead high level.
+REALTIME_WATCHDOG_TIMEOUT = 0.3
 
 
 class ScenarioError(ValueError):
@@ -174,32 +181,45 @@ def check_rotation(vals: tuple[float, ...], tol: float = 1e-6) -> None:
         raise ScenarioError(f"--goal-rotation is not a rotation (|R^T R - I| = {orth:.2g}, det = {det:.6g})")
 
 
-FAULT_RE = re.compile(r"^(?P<kind>[a-z][a-z0-9_-]*)(?:@(?P<at>[0-9.eE+-]+))?(?::(?P<params>.+))?$")
+FAULT_RE = re.compile(r"^(?P<kind>[a-z][a-z0-9_-]*)(?::(?P<target>[a-z][a-z0-9_-]*))?"
+                      r"(?:@(?P<at>[^+:]*)(?:\+(?P<dur>[^:]*))?)?(?::(?P<params>.+))?$")
 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """``KIND[@T][:key=value[,key=value...]]``, e.g. ``kill-servo@5`` or ``drop-images@2:rate=0.1``.
-    Stored with the run (and in the report); injection is done by the fault module."""
+    """``KIND[:TARGET][@T[+D]][:key=value[,key=value...]]``, e.g. ``kill:high-level@5``, ``vision-blackout@4+0.5``
+    or ``drop-images@2:rate=0.1``. ``TARGET`` is a process of the stack (``SERVICES``), ``T`` the simulated time
+    of the injection, ``D`` how long it lasts (s). Stored with the run (and in the report); which kinds exist and
+    how they are injected is :mod:`ballplate.faults`."""
 
     kind: str
     at: float | None = None
     params: dict[str, float | str] = field(default_factory=dict)
     spec: str = ""
+    target: str | None = None
+    duration: float | None = None
+
+    @staticmethod
+    def _time(text: str, what: str, spec: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise ScenarioError(f"--fault {spec!r}: {what} {text!r} is not a number") from None
+        if not math.isfinite(v) or v < 0:
+            raise ScenarioError(f"--fault {spec!r}: {what} must be a finite number >= 0")
+        return v
 
     @classmethod
     def parse(cls, text: str) -> "FaultSpec":
         m = FAULT_RE.match(text.strip())
         if not m:
-            raise ScenarioError(f"--fault {text!r}: expected KIND[@T][:key=value,...]")
-        at = None
-        if m["at"] is not None:
-            try:
-                at = float(m["at"])
-            except ValueError:
-                raise ScenarioError(f"--fault {text!r}: time {m['at']!r} is not a number") from None
-            if not math.isfinite(at) or at < 0:
-                raise ScenarioError(f"--fault {text!r}: time must be >= 0")
+            raise ScenarioError(f"--fault {text!r}: expected KIND[:TARGET][@T[+D]][:key=value,...]")
+        if m["target"] is not None and m["target"] not in SERVICES:
+            raise ScenarioError(f"--fault {text!r}: unknown target {m['target']!r} (choose from {', '.join(SERVICES)})")
+        at = None if m["at"] is None else cls._time(m["at"], "time", text)
+        dur = None if m["dur"] is None else cls._time(m["dur"], "duration", text)
+        if dur is not None and dur <= 0:
+            raise ScenarioError(f"--fault {text!r}: duration must be > 0")
         params: dict[str, float | str] = {}
         for item in (m["params"] or "").split(",") if m["params"] else []:
             k, sep, v = item.partition("=")
@@ -209,7 +229,7 @@ class FaultSpec:
                 params[k.strip()] = float(v)
             except ValueError:
                 params[k.strip()] = v.strip()
-        return cls(kind=m["kind"], at=at, params=params, spec=text.strip())
+        return cls(kind=m["kind"], at=at, params=params, spec=text.strip(), target=m["target"], duration=dur)
 
 
 # ------------------------------------------------------------------------------------------- run config
@@ -332,6 +352,8 @@ class RunConfig:
         }
 
     def servo_config(self, run_dir: str) -> dict[str, Any]:
+        if self.clock == "realtime":
+            return {"clock": self.clock, "watchdog_timeout": REALTIME_WATCHDOG_TIMEOUT}
         return {"clock": self.clock}
 
     def highlevel_config(self, run_dir: str) -> dict[str, Any]:

@@ -87,6 +87,13 @@ class LifecycleState(Message, frozen=True, tag="LifecycleState/1"):
     state: LifecycleStateName
     detail: str = ""
 
+    def validate(self) -> None:
+        super().validate()
+        if not self.node or len(self.node) > 64:
+            raise MessageError("node name empty or too long")
+        if len(self.detail) > 4096:
+            raise MessageError(f"detail too long ({len(self.detail)} characters)")
+
 
 class JointState(Message, frozen=True, tag="JointState/1"):
     """Measured joint positions (rad), velocities (rad/s) and efforts (N m) of the arm."""
@@ -177,19 +184,31 @@ class StereoImagePair(Message, frozen=True, tag="StereoImagePair/1"):
             raise MessageError("image buffer size does not match width x height")
 
 
-class GroundTruth(Message, frozen=True, tag="GroundTruth/1"):
-    """Simulation only (hardware has no such thing): the true ball pose in the plate frame, for records."""
+class GroundTruth(Message, frozen=True, tag="GroundTruth/2"):
+    """Simulation only (hardware has no such thing): the true ball pose in the plate frame, for records.
+    ``sim_time``: the simulated driver's time of the sample (s from the run's start, the ``t`` of
+    ground_truth.csv); equal to ``stamp`` in lockstep, while in realtime ``stamp`` is the monotonic clock."""
 
     position: list[float]       # x, y, z in the plate frame
     quaternion: list[float]     # w, x, y, z body -> plate
     plate_roll: float
     plate_pitch: float
+    sim_time: float | None = None   # None: the same as stamp
 
     def validate(self) -> None:
         super().validate()
         _finite_seq("position", self.position, 3)
         _finite_seq("quaternion", self.quaternion, 4)
         _finite("plate angles", self.plate_roll, self.plate_pitch)
+        if self.sim_time is not None:
+            _finite("sim_time", self.sim_time)
+            if self.sim_time < 0:
+                raise MessageError(f"sim_time is negative ({self.sim_time})")
+
+    @property
+    def driver_time(self) -> float:
+        """The simulated time of the sample (``sim_time``, else ``stamp``)."""
+        return self.stamp if self.sim_time is None else self.sim_time
 
 
 # --------------------------------------------------------------------------------------------- servo
@@ -216,8 +235,11 @@ class PlateSetpoint(Message, frozen=True, tag="PlateSetpoint/1"):
 ServoMode = Literal["waiting", "tracking", "leveling", "level_hold"]
 
 
-class ServoStatus(Message, frozen=True, tag="ServoStatus/1"):
-    """The joint servo's state. ``mode`` is ``leveling``/``level_hold`` while its watchdog has taken over."""
+class ServoStatus(Message, frozen=True, tag="ServoStatus/2"):
+    """The joint servo's state. ``mode`` is ``leveling``/``level_hold`` while its watchdog has taken over.
+    ``setpoint_stamp`` is the stamp of the setpoint in use, i.e. the capture stamp of the stereo pair it was
+    computed from; ``latency`` = the servo's clock at its first tick with that setpoint minus that stamp: the
+    end-to-end latency capture -> vision -> controller -> servo (realtime: the monotonic clock throughout)."""
 
     mode: ServoMode
     watchdog_tripped: bool
@@ -226,6 +248,22 @@ class ServoStatus(Message, frozen=True, tag="ServoStatus/1"):
     setpoint_age: float         # s since the last valid setpoint (inf encoded as -1: never)
     rejected: int               # malformed or out-of-range messages rejected so far
     clamped: int                # setpoints clamped by the tilt / rate limits so far
+    setpoint_stamp: float = -1.0   # stamp of the setpoint in use (-1: none yet)
+    latency: float = -1.0          # s from setpoint_stamp to the first tick that used it (-1: none yet)
+
+    def validate(self) -> None:
+        super().validate()
+        _finite("plate angles", self.plate_roll, self.plate_pitch)
+        if abs(self.plate_roll) > MAX_SETPOINT_TILT or abs(self.plate_pitch) > MAX_SETPOINT_TILT:
+            raise MessageError(f"plate tilt out of range (roll {self.plate_roll}, pitch {self.plate_pitch})")
+        _finite("setpoint_age", self.setpoint_age)
+        if self.setpoint_age < -1.0:
+            raise MessageError(f"setpoint_age out of range ({self.setpoint_age})")
+        if self.rejected < 0 or self.clamped < 0:
+            raise MessageError("negative counter")
+        _finite("setpoint_stamp / latency", self.setpoint_stamp, self.latency)
+        if self.setpoint_stamp < -1.0 or self.latency < -1.0:
+            raise MessageError(f"setpoint_stamp / latency out of range ({self.setpoint_stamp}, {self.latency})")
 
 
 # --------------------------------------------------------------------------------------------- high level
@@ -262,6 +300,21 @@ class HighLevelStatus(Message, frozen=True, tag="HighLevelStatus/1"):
     rejected: int
     done: bool
     detail: str = ""
+
+    def validate(self) -> None:
+        super().validate()
+        _finite("status", self.progress, self.tracking_error, self.orientation_error)
+        _finite_seq("reference", self.reference)
+        if len(self.reference) not in (0, 2):
+            raise MessageError(f"reference has {len(self.reference)} values, expected 0 or 2")
+        if not 0.0 <= self.progress <= 1.0:
+            raise MessageError(f"progress out of range ({self.progress})")
+        if self.tracking_error < 0 or not 0.0 <= self.orientation_error <= 3.2:
+            raise MessageError(f"error out of range ({self.tracking_error}, {self.orientation_error})")
+        if self.segment < 0 or self.rejected < 0:
+            raise MessageError("negative segment or counter")
+        if len(self.detail) > 4096:
+            raise MessageError(f"detail too long ({len(self.detail)} characters)")
 
 
 MsgT = TypeVar("MsgT", bound=Message)

@@ -1,14 +1,20 @@
 #!/usr/bin/env bash
 # Run the compose stack for real under podman + runc, on a machine without Docker or a registry.
 #
-#   deploy/podman-run.sh [--smoke] [--secure] [--run-dir DIR] [--exit-from SERVICE] [--keep-images]
+#   deploy/podman-run.sh [--smoke] [--secure] [--run-dir DIR] [--scenario S] [--driver D] [--seed N]
+#                        [--duration S] [--exit-from SERVICE] [--keep-images]
 #
 #   --smoke        container plumbing only: the real image, network, DNS, healthcheck, volumes, SIGTERM and
 #                  exit-code path, with tiny bus probes instead of the services (router = ballplate.bus
 #                  open_router; robot publishes ticks, servo acks them and sends joint commands, the high
 #                  level counts both and ends the run). Needs no process configs.
-#   (default)      the real stack: `ballplate service <name> --config /config/<name>.json`; DIR/config/
-#                  must hold router.json, robot.json, servo.json, high-level.json (written by the launcher).
+#   (default)      the real stack: `ballplate service <name> --config /config/<name>.json`, to the high
+#                  level's done (it exits 0 then, 1 when stopped earlier or at the duration cap). DIR/config/
+#                  holds router.json, robot.json, servo.json, high-level.json: written by
+#                  deploy/container_run.py (scenario paper-test-1 by default) unless already there; after the
+#                  run, container_run.py report computes DIR/report.json (ballplate.report) on the host.
+#   --scenario S, --driver D, --seed N, --duration S (cap on simulated time)
+#                  (re)write the configs for this run (container_run.py configs).
 #   --secure       add deploy/secure/docker-compose.secure.yml: generated credentials + access control.
 #                  With --smoke the high level also plays rogue (joint commands) and the check demands
 #                  that the robot received none of them.
@@ -20,7 +26,8 @@
 # Steps (timed, printed at the end and written to DIR/podman-timings.json): apt-get install podman runc
 # debootstrap (if missing), a local Debian base by debootstrap + podman import (no registry), podman build
 # with the host's CA bundle as a build secret, podman system service + DOCKER_HOST for the Compose v2
-# binary of compose-go, compose up --abort-on-container-exit --exit-code-from S, compose down, clean-up.
+# binary of compose-go, compose up --abort-on-container-exit --exit-code-from S, compose down, the report
+# (not --smoke: container_run.py report, on the host; its status joins the exit status), clean-up.
 # Everything podman keeps lives under $WORK (default /tmp/ballplate-podman); the netavark firewall chains
 # and net.ipv4.ip_forward are restored. Needs root.
 set -euo pipefail
@@ -32,6 +39,7 @@ IMAGE="${BALLPLATE_IMAGE:-localhost/ballplate:latest}"
 BASE="${BALLPLATE_BASE_IMAGE:-localhost/debian:bookworm}"
 PY="${PYTHON:-python3}"
 SMOKE=0 SECURE=0 KEEP=0 RUN_DIR="" EXIT_FROM="high-level"
+declare -a CONFIG_ARGS=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --smoke) SMOKE=1 ;;
@@ -39,7 +47,8 @@ while [ $# -gt 0 ]; do
     --keep-images) KEEP=1 ;;
     --run-dir) RUN_DIR="$2"; shift ;;
     --exit-from) EXIT_FROM="$2"; shift ;;
-    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    --scenario|--driver|--seed|--duration) CONFIG_ARGS+=("$1" "$2"); shift ;;
+    -h|--help) sed -n '2,35p' "$0"; exit 0 ;;
     *) echo "podman-run.sh: unknown argument $1" >&2; exit 2 ;;
   esac
   shift
@@ -194,11 +203,11 @@ services:
 EOF
   COMPOSE_ARGS+=(-f "$RUN_DIR/config/smoke.compose.yml")
 else
-  for n in router robot servo high-level; do
-    [ -f "$RUN_DIR/config/$n.json" ] || {
-      echo "podman-run.sh: $RUN_DIR/config/$n.json missing: write the process configs first (the launcher" \
-           "writes them for a run directory), or use --smoke" >&2; exit 2; }
-  done
+  missing=0
+  for n in router robot servo high-level; do [ -f "$RUN_DIR/config/$n.json" ] || missing=1; done
+  if [ "$missing" = 1 ] || [ "${#CONFIG_ARGS[@]}" -gt 0 ]; then
+    "$PY" "$HERE/container_run.py" configs "$RUN_DIR" "${CONFIG_ARGS[@]}" >&2
+  fi
 fi
 export BALLPLATE_RUN_DIR="$RUN_DIR" BALLPLATE_IMAGE="$IMAGE"
 step "compose config" "$COMPOSE" "${COMPOSE_ARGS[@]}" config --quiet
@@ -229,7 +238,8 @@ for s in router robot servo high-level; do
 done
 "$COMPOSE" "${COMPOSE_ARGS[@]}" ps -a --format '{{.Service}} {{.State}} {{.ExitCode}}' \
   >"$RUN_DIR/logs/exit-codes.txt" 2>&1 || true
-step "compose down" "$COMPOSE" "${COMPOSE_ARGS[@]}" down --volumes --timeout 20
+compose_down() { "$COMPOSE" "${COMPOSE_ARGS[@]}" down --volumes --timeout 20 >>"$RUN_DIR/logs/compose-down.log" 2>&1; }
+step "compose down" compose_down
 if [ "$SMOKE" = 1 ] && [ "$RC" = 0 ]; then
   "$PY" "$HERE/smoke_probe.py" check "$RUN_DIR" "$SECURE" || RC=$?
 fi
@@ -245,4 +255,16 @@ fi
 echo "--- timings (s)" >&2
 for i in "${!STEP_NAMES[@]}"; do printf '%8.1f  %s\n' "${STEP_SECS[$i]}" "${STEP_NAMES[$i]}" >&2; done
 echo "run directory: $RUN_DIR (exit code $RC from $EXIT_FROM)" >&2
+
+# ------------------------------------------------------------------ 9. the run's report, on the host
+if [ "$SMOKE" = 0 ]; then
+  if [ -f "$RUN_DIR/run.json" ]; then
+    echo "==> report (container_run.py report)" >&2
+    REPORT_RC=0
+    "$PY" "$HERE/container_run.py" report "$RUN_DIR" --compose-exit "$RC" || REPORT_RC=$?
+    [ "$RC" = 0 ] && RC=$REPORT_RC
+  else
+    echo "podman-run.sh: no $RUN_DIR/run.json: no report (write the configs with deploy/container_run.py)" >&2
+  fi
+fi
 exit "$RC"

@@ -176,10 +176,13 @@ class GroundTruthSample:
     world_from_plate: FloatArray    # 4x4
     ball_world: FloatArray          # ball centre, world
 
-    def to_msg(self, seq: int = 0) -> msgs.GroundTruth:
-        return msgs.GroundTruth(stamp=self.stamp, seq=seq, position=[float(v) for v in self.position],
+    def to_msg(self, seq: int = 0, stamp: float | None = None) -> msgs.GroundTruth:
+        """``stamp``: the bus clock's time of the sample (realtime: monotonic); ``sim_time`` is always ours."""
+        return msgs.GroundTruth(stamp=self.stamp if stamp is None else stamp, seq=seq,
+                                position=[float(v) for v in self.position],
                                 quaternion=[float(v) for v in self.quaternion],
-                                plate_roll=float(self.plate_roll), plate_pitch=float(self.plate_pitch))
+                                plate_roll=float(self.plate_roll), plate_pitch=float(self.plate_pitch),
+                                sim_time=float(self.stamp))
 
 
 @dataclass(frozen=True)

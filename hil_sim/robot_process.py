@@ -10,8 +10,14 @@ Clocks:
 
 * ``lockstep``: :class:`ballplate.lockstep.LockstepMaster` ticks after the state for t_k is out and waits for
   every live participant's ack (the required ones must register first, within ``participant_timeout``).
-* ``realtime``: absolute-deadline pacing to the wall clock. A period that starts more than ``stall_threshold``
-  late is a stall: it is logged and the schedule re-anchored to now; missed time is never replayed in a burst.
+* ``realtime``: absolute-deadline pacing to the wall clock. Every sample (joint state, images, ground truth,
+  calibration, lifecycle) is stamped with the monotonic clock (``time.monotonic()``, system-wide on Linux) of
+  the instant it was captured, so that services compare stamps with their own clock; the simulated driver keeps
+  its own time (``GroundTruth.sim_time``, ``t`` of ground_truth.csv, from 0). A period that starts more than
+  ``stall_threshold`` late is a stall (this process did not get the CPU): it is logged, and the simulated world
+  lives through the missed periods as the real one would (the physics is stepped silently with the latest
+  command, ground_truth.csv keeps its row per period), up to ``max_catch_up`` s; beyond that the world pauses
+  and the schedule re-anchors. Missed periods are never published in a burst.
 
 The loop itself is transport-agnostic (:class:`RobotLoop` with a :class:`LoopIO`): ``ballplate sim`` runs it
 without Zenoh (:func:`run_local`), the bus-facing process with :class:`ZenohIO` (:func:`run_process`).
@@ -81,11 +87,17 @@ class RobotProcessConfig:
     required_participants: list[str] = field(default_factory=list)
     participant_timeout: float = 30.0       # wall s to wait for the required participants (lockstep)
     stall_timeout: float = 30.0             # wall s a live participant may stay silent before it is dropped
-    stall_threshold: float = 0.05           # s late = a stall (realtime): log, re-anchor
+    stall_threshold: float = 0.05           # s late = a stall (realtime): log, simulate the missed periods
+    max_catch_up: float = 1.0               # s of missed wall time a stall's catch-up simulates at most
     ball_start: tuple[float, float] | None = None
     ball_orientation: tuple[float, ...] | None = None   # 9 values, body -> plate at t=0, row-major
     hold_tilt: tuple[float, float] | None = None   # (roll, pitch): the process servoes the plate there itself
     publish_images: bool = True
+    timing_log: str | None = None           # bench: at exit, write per-frame times (time.monotonic) to this JSON
+                                            # file: image stamp, period start, after publishing; None: off
+    image_blackouts: list[tuple[float, float]] = field(default_factory=list)   # fault injection (simulation):
+                                            # [start, end) s of driver time in which no stereo pair is published
+    stats_file: str | None = None           # at exit, write rejection counters etc. here (ballplate.faults)
     station: StationConfig = field(default_factory=StationConfig)
     bus: dict[str, Any] = field(default_factory=dict)   # BusConfig overrides (connect, namespace, ...)
 
@@ -94,9 +106,14 @@ class RobotProcessConfig:
             raise ConfigError(f"period must be in (0, 0.1] s (got {self.period})")
         if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"duration must be positive (got {self.duration})")
+        for a, b in self.image_blackouts:
+            if not (math.isfinite(a) and math.isfinite(b) and 0 <= a < b):
+                raise ConfigError(f"image_blackouts: [{a}, {b}] is not an interval [start, end) of times >= 0")
         for n in ("participant_timeout", "stall_timeout", "stall_threshold"):
             if not getattr(self, n) > 0:
                 raise ConfigError(f"{n} must be positive")
+        if not (math.isfinite(self.max_catch_up) and self.max_catch_up >= 0):
+            raise ConfigError(f"max_catch_up must be >= 0 (got {self.max_catch_up})")
         if self.hold_tilt is not None and max(abs(v) for v in self.hold_tilt) > math.radians(20):
             raise ConfigError(f"hold_tilt {self.hold_tilt} beyond 20 deg")
         self.driver_settings()   # validates the driver name and its config now, not at start-up
@@ -205,13 +222,26 @@ class RobotLoop:
         self._hold_q: np.ndarray | None = None
         self._writer: GroundTruthWriter | None = None
         self._last_recorded = -1.0
+        self.blackouts: dict[int, dict[str, Any]] = {}   # fault injection: what was withheld per blackout
+        self._timing: list[tuple[float, float, float]] | None = [] if config.timing_log else None
         self.monotonic: Callable[[], float] = time.monotonic      # realtime pacing clock (tests inject one)
+        self._wall: float | None = None     # realtime: the bus (monotonic) time of the current driver instant
         self.sleep: Callable[[float], bool] = self.stop.wait       # sleep; True if stopped meanwhile
         driver.listeners.append(lambda state, detail: self._publish_lifecycle())
 
     # -------------------------------------------------------------- lifecycle
     def _stamp(self) -> float:
+        """The bus clock now: the driver's (simulated) time in lockstep, the monotonic clock in realtime."""
+        if self.cfg.clock == "realtime":
+            return self.monotonic()
         return self.driver.now() if self.driver.state in ("inactive", "active") else 0.0
+
+    def _bus_time(self, t_driver: float) -> float:
+        """Bus stamp of a sample taken at driver time ``t_driver`` (realtime: mapped onto the monotonic clock
+        through the current period's wall time; lockstep: unchanged)."""
+        if self._wall is None:
+            return t_driver
+        return self._wall - (self.driver.now() - t_driver)
 
     def _publish_lifecycle(self, detail: str = "") -> None:
         self._seq_life += 1
@@ -241,7 +271,7 @@ class RobotLoop:
                 self._hold_q = self._solve_hold(cfg.hold_tilt)
             self.io.start()
             d.activate()
-            self.io.calibration(d.calibration().to_msg(d.now()))
+            self.io.calibration(d.calibration().to_msg(self._stamp()))
             self._set_node_state("active")
             t_wall0 = time.perf_counter()
             if cfg.clock == "realtime":
@@ -268,6 +298,8 @@ class RobotLoop:
         d = self.driver
         try:
             if d.state in ("inactive", "active"):
+                if self.cfg.clock == "realtime":
+                    self._wall = self.monotonic()
                 self._record()        # the final state, at the end time
                 self.stats.sim_time = d.now()
             if d.state == "active":
@@ -281,6 +313,8 @@ class RobotLoop:
         finally:
             if self._writer is not None:
                 self._writer.close()
+            if self._timing is not None and self.cfg.timing_log:
+                Path(self.cfg.timing_log).write_text(json.dumps({"clock": self.cfg.clock, "frames": self._timing}))
             if self._node_state != "error":
                 self._set_node_state("finalized")
             self.io.close()
@@ -302,24 +336,44 @@ class RobotLoop:
         dur = self.cfg.duration
         return dur is not None and self.driver.now() >= dur - 1e-9
 
-    def _record(self) -> None:
+    def _record(self, publish: bool = True) -> None:
         gt = self.driver.ground_truth()
         if gt is not None and gt.stamp != self._last_recorded:   # one row per instant
             self._last_recorded = gt.stamp
             if self._writer is not None:
                 self._writer.write(gt)
-            self.io.ground_truth(gt.to_msg(self.stats.periods))
+            if publish:
+                self.io.ground_truth(gt.to_msg(self.stats.periods, stamp=self._bus_time(gt.stamp)))
 
     def _publish_state(self, k: int) -> None:
         d = self.driver
-        self.io.joint_state(d.read().to_msg(k))
+        t_period = time.monotonic() if self._timing is not None else 0.0
+        js = d.read()
+        self.io.joint_state(dataclasses.replace(js, stamp=self._bus_time(js.stamp)).to_msg(k))
         t0 = time.perf_counter()
         frame = d.capture()
         self.stats.capture_time += time.perf_counter() - t0
+        if frame is not None and self._withheld(frame.stamp):
+            frame = None
         if frame is not None:
+            frame = dataclasses.replace(frame, stamp=self._bus_time(frame.stamp))   # stamped at capture
             self.io.images(frame.to_msg(self.stats.frames))
             self.stats.frames += 1
+            if self._timing is not None:
+                self._timing.append((frame.stamp, t_period, time.monotonic()))
         self._record()
+
+    def _withheld(self, stamp: float) -> bool:
+        """Fault injection: True if a stereo pair captured at ``stamp`` falls in a configured blackout."""
+        for i, (a, b) in enumerate(self.cfg.image_blackouts):
+            if a - 1e-9 <= stamp < b - 1e-9:
+                w = self.blackouts.setdefault(i, {"from": a, "to": b, "withheld": 0, "first_withheld": stamp})
+                if not w["withheld"]:
+                    log.warning("vision blackout (fault): no stereo images from t=%.3f to t=%.3f", a, b)
+                w["withheld"] += 1
+                w["last_withheld"] = stamp
+                return True
+        return False
 
     def _apply_command(self) -> None:
         d = self.driver
@@ -369,14 +423,39 @@ class RobotLoop:
                     break
             elif now - deadline > self.cfg.stall_threshold:
                 self.stats.stalls += 1
-                log.warning("realtime: period %d started %.1f ms late (stall), re-anchoring", k,
-                            (now - deadline) * 1e3)
-                anchor, k_anchor = now, k
+                late = now - deadline
+                missed = int(late / period + 1e-9)          # whole periods the world lived through meanwhile
+                n_max = int(self.cfg.max_catch_up / period + 1e-9)
+                k = self._catch_up(k, min(missed, n_max))
+                if missed > n_max:                          # too long: the world pauses for the rest
+                    anchor, k_anchor = now, k
+                    log.warning("realtime: period %d started %.1f ms late (stall): simulated %.0f ms of it, "
+                                "re-anchoring", k, late * 1e3, n_max * period * 1e3)
+                else:
+                    log.warning("realtime: period %d started %.1f ms late (stall): simulated the missed %d "
+                                "period(s) without publishing", k, late * 1e3, missed)
+                if self._done():
+                    break
+            self._wall = self.monotonic()
             self._publish_state(k)
             self._apply_command()
             self._advance()
             k += 1
             self.stats.periods = k
+
+    def _catch_up(self, k: int, n: int) -> int:
+        """Step the world through ``n`` periods a stall took from us, publishing nothing (a burst of stale
+        states would only mislead the services): the latest command is applied as it arrives, the ground
+        truth file keeps its row per period. Returns the new period index."""
+        for _ in range(n):
+            if self._done():
+                break
+            self._record(publish=False)
+            self._apply_command()
+            self._advance()
+            k += 1
+            self.stats.periods = k
+        return k
 
 
 # ------------------------------------------------------------------------------------------- Zenoh
@@ -468,6 +547,12 @@ def run_process(config: RobotProcessConfig, stop: threading.Event | None = None)
                  s.sim_time, s.periods, s.frames, s.commands, s.refused, driver.clamp_count, s.realtime_factor,
                  1e3 * s.step_time / max(s.periods, 1), 1e3 * s.capture_time / max(s.frames, 1), s.stalls,
                  f", dropped participants: {io.master.dropped}" if io.master is not None and io.master.dropped else "")
+        if config.stats_file:
+            from ballplate.faults import write_stats
+
+            write_stats(config.stats_file, node, sim_time=s.sim_time, periods=s.periods, frames=s.frames,
+                        stalls=s.stalls, wall_time=s.wall_time, image_blackouts=list(loop.blackouts.values()),
+                        dropped_participants=[list(d) for d in (io.master.dropped if io.master else [])])
         return status
     finally:
         node.close()

@@ -206,3 +206,169 @@ def test_smoke_stack_under_podman():
                        capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "smoke: OK" in r.stdout + r.stderr
+
+
+# ------------------------------------------------------------------ a scenario across containers
+def container_run():
+    spec = importlib.util.spec_from_file_location("container_run", DEPLOY / "container_run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_container_configs_are_the_run_configs_with_container_paths(tmp_path):
+    from hil_sim.robot_process import RobotProcessConfig
+    from services.highlevel.config import HighLevelConfig
+    from services.servo.config import ServoConfig
+
+    from ballplate.router import RouterConfig
+    from ballplate.scenarios import RunConfig
+
+    cr = container_run()
+    r = subprocess.run([sys.executable, str(DEPLOY / "container_run.py"), "configs", str(tmp_path / "run"),
+                        "--scenario", "paper-test-1", "--driver", "kinematic", "--seed", "3"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    conf = {n: json.loads((tmp_path / "run" / "config" / f"{n}.json").read_text()) for n in SERVICES}
+    run = RunConfig.from_dict(json.loads((tmp_path / "run" / "run.json").read_text()))
+    assert run.driver == "kinematic" and run.seed == 3 and run.out_dir == str((tmp_path / "run").resolve())
+    # exactly what the launcher would write, with /run-dir for the run directory, plus the standalone end
+    local = run.process_configs(cr.CONTAINER_RUN_DIR)
+    assert conf["robot"] == local["robot"] and conf["servo"] == local["servo"]
+    assert conf["robot"]["out_dir"] == "/run-dir" and conf["high-level"]["run_dir"] == "/run-dir"
+    assert conf["high-level"] == {**local["high-level"], "exit_when_done": True, "max_duration": run.duration}
+    # every process accepts its file, and the router opens the mounted Zenoh configuration
+    rc = RouterConfig.from_dict(conf["router"])
+    assert rc.zenoh_config == "/etc/ballplate/router.json5" and rc.listen == ["tcp/0.0.0.0:7447"]
+    assert {v["target"] for v in normalized(tmp_path / "run")["services"]["router"]["volumes"]} >= {rc.zenoh_config}
+    RobotProcessConfig.from_dict(conf["robot"])
+    ServoConfig.from_dict(conf["servo"])
+    hl = HighLevelConfig.from_dict(conf["high-level"])
+    assert hl.exit_when_done and hl.max_duration == run.duration
+    # a fixed-duration scenario cannot end by the high level's exit: refused with the reason
+    r = subprocess.run([sys.executable, str(DEPLOY / "container_run.py"), "configs", str(tmp_path / "reg"),
+                        "--scenario", "regulation"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "fixed duration" in r.stderr
+
+
+def _fake_container_run(d: Path, hl_exit: int, done: bool) -> None:
+    """The files a container run leaves: run.json, ground truth, plan, estimates, exit codes."""
+    from ballplate.scenarios import RunConfig
+
+    cr = container_run()
+    cr.write_configs(d, RunConfig.build("paper-test-1", driver="kinematic"))
+    (d / "logs").mkdir()
+    ts = [0.005 * k for k in range(401)]                       # 2 s; the ball reaches the goal at t=1.5
+    rows = ["t,x,y,z,qw,qx,qy,qz,plate_roll,plate_pitch"]
+    for t in ts:
+        a = min(t / 1.5, 1.0)
+        rows.append(f"{t:.3f},0.08,{-0.047 - 0.033 * a if t <= 1.5 else -0.05:.5f},0.035,1,0,0,0,0,0")
+    (d / "ground_truth.csv").write_text("\n".join(rows) + "\n")
+    (d / "plan.json").write_text(json.dumps({"start": [0.08, -0.047], "goal": [0.08, -0.08], "waypoints": []}))
+    est = ["t,x,y,vx,vy,meas_x,meas_y,meas_z,ref_x,ref_y,roll,pitch,phase"]
+    for t in ts[::4]:
+        phase = "done" if done and t >= 1.5 else "tracking"
+        est.append(f"{t:.3f},0.08,-0.06,0,0,0.08,-0.06,0.035,0.08,-0.06,0,0,{phase}")
+    (d / "estimates.csv").write_text("\n".join(est) + "\n")
+    (d / "logs" / "exit-codes.txt").write_text(
+        f"high-level exited {hl_exit}\nrobot exited 0\nrouter exited 0\nservo exited 0\n")
+    (d / "podman-timings.json").write_text(json.dumps({"compose up (to high-level's exit)": 30.0, "exit_code": hl_exit}))
+
+
+def test_container_report_cuts_at_the_high_levels_done(tmp_path):
+    cr = container_run()
+    _fake_container_run(tmp_path, hl_exit=0, done=True)
+    code, rep, lines = cr.make_report(tmp_path, compose_exit=0)
+    assert code == 0 and rep["status"] == "completed" and rep["end_time"] == 1.5
+    assert rep["metrics"]["sim_time"] == [0.0, 1.5]                       # cut at done, not at the robot's stop
+    assert rep["metrics"]["final_position_error"] < 1e-6                  # at done the ball was on the goal
+    assert rep["processes"]["high-level"]["returncode"] == 0
+    assert rep["container_timings"]["compose up (to high-level's exit)"] == 30.0
+    assert json.loads((tmp_path / "report.json").read_text())["status"] == "completed"
+    assert any("completed" in ln for ln in lines)
+
+
+@pytest.mark.parametrize("hl_exit,done,compose_exit", [(1, False, 1), (0, False, 0), (1, True, 1)])
+def test_container_report_fails_without_done_or_with_a_failed_high_level(tmp_path, hl_exit, done, compose_exit):
+    cr = container_run()
+    _fake_container_run(tmp_path, hl_exit=hl_exit, done=done)
+    code, rep, _ = cr.make_report(tmp_path, compose_exit=compose_exit)
+    assert code == 1 and rep["status"] == "failed"
+    assert (rep["end_time"] is None) == (not done)
+    assert ("never done" in rep["end_reason"]) == (not done)
+    assert f"high level exit status {hl_exit}" in rep["end_reason"]
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("exit_when_done,expected", [(True, 1), (False, 0)])
+def test_standalone_high_level_exit_status_says_whether_its_maneuver_finished(zenoh_router, tmp_path,
+                                                                                exit_when_done, expected):
+    """In a container the high level's exit is the run's verdict (compose --exit-code-from high-level):
+    stopped (SIGTERM, e.g. compose aborting because another container died) before its maneuver is done it
+    exits 1; under the launcher (exit_when_done false) a stop is the normal end and exits 0."""
+    import signal
+    import time
+
+    from ballplate.bus import Node
+    from ballplate.scenarios import RunConfig
+
+    conf = RunConfig.build("paper-test-1").highlevel_config(str(tmp_path))
+    conf.update(exit_when_done=exit_when_done, max_duration=120.0)
+    f = tmp_path / "high-level.json"
+    f.write_text(json.dumps(conf))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BALLPLATE_ZENOH_USER")}
+    p = subprocess.Popen([sys.executable, "-m", "ballplate.cli", "service", "high-level", "--config", str(f)],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        with Node("watcher") as w:
+            deadline = time.monotonic() + 60
+            while "high-level" not in w.alive_nodes() and time.monotonic() < deadline and p.poll() is None:
+                time.sleep(0.2)
+            assert "high-level" in w.alive_nodes(), "the high level did not come up"
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == expected, out[-2000:]
+    if exit_when_done:
+        assert "maneuver not finished (stopped by a signal, phase acquiring)" in out
+
+
+@pytest.mark.containers
+@pytest.mark.slow
+def test_paper_test_1_across_containers(tmp_path):
+    """The paper's Test 1 for real, one container per process under podman + runc, secured (usrpwd + ACL):
+    configs from RunConfig, compose up until the high level's done ends it, report.json on the host. Then a
+    run capped before done must fail (the high level exits 1, so --exit-code-from cannot hide it); that
+    second run also removes every podman state the first one kept."""
+    if os.environ.get("BALLPLATE_CONTAINER_TESTS") != "1":
+        pytest.skip("set BALLPLATE_CONTAINER_TESTS=1 to run deploy/podman-run.sh (root, podman, ~5 min cold)")
+    if os.geteuid() != 0:
+        pytest.skip("deploy/podman-run.sh needs root (rootful podman)")
+    compose_binary()
+    env = {**os.environ, "BALLPLATE_PODMAN_WORK": str(tmp_path / "podman"), "PYTHON": sys.executable}
+    script = ["bash", str(DEPLOY / "podman-run.sh")]
+    try:
+        ok = subprocess.run(script + ["--secure", "--keep-images", "--run-dir", str(tmp_path / "t1")],
+                            capture_output=True, text=True, timeout=2400, env=env)
+    finally:   # without --keep-images: this run cleans up after both
+        capped = subprocess.run(script + ["--driver", "kinematic", "--duration", "2", "--run-dir",
+                                          str(tmp_path / "capped")], capture_output=True, text=True,
+                                timeout=2400, env=env)
+    assert ok.returncode == 0, ok.stderr[-4000:]
+    rep = json.loads((tmp_path / "t1" / "report.json").read_text())
+    m = rep["metrics"]
+    assert rep["status"] == "completed" and rep["end_reason"].startswith("high level done"), rep["end_reason"]
+    assert rep["config"]["scenario"] == "paper-test-1" and rep["config"]["driver"] == "pybullet"
+    assert m["ball_on_plate"] and m["final_position_error"] <= 0.005, m
+    assert m["final_orientation_error"] <= 0.05 and m["max_path_deviation"] <= 0.010, m
+    assert {n: p["returncode"] for n, p in rep["processes"].items()} == {n: 0 for n in SERVICES}
+    assert "phase settling -> done" in (tmp_path / "t1" / "logs" / "high-level.log").read_text()
+    assert rep["container_timings"]["exit_code"] == 0
+    assert capped.returncode == 1, capped.stderr[-4000:]
+    rep2 = json.loads((tmp_path / "capped" / "report.json").read_text())
+    assert rep2["status"] == "failed" and "never done" in rep2["end_reason"]
+    assert rep2["processes"]["high-level"]["returncode"] == 1
+    assert "maneuver not finished (max_duration reached" in (tmp_path / "capped" / "logs" / "high-level.log").read_text()
+    assert not (tmp_path / "podman" / "storage").exists()              # every image and container removed

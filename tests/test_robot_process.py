@@ -211,21 +211,29 @@ def test_local_loop_realtime_factor_is_reported(tmp_path) -> None:
     assert gt.position[-1, 1] < gt.position[0, 1]          # roll > 0 rolls the ball to -y
 
 
-def test_realtime_stall_is_logged_and_re_anchored_without_a_burst(tmp_path, caplog) -> None:
-    """A fake wall clock: period 10 takes 100 ms (a stall). Afterwards periods start 5 ms apart again
-    (re-anchored), not back to back to catch up."""
+def test_realtime_stall_is_logged_and_lived_through_without_a_burst(tmp_path, caplog) -> None:
+    """A fake wall clock: period 10 takes 100 ms (a stall). The world does not wait for a stalled computer: the
+    missed periods are simulated silently (ground truth keeps a row per period), the next published state is
+    100 ms of simulated time later, and publishing goes on at 5 ms intervals (no burst). Every bus stamp is the
+    monotonic clock at capture; the simulated time stays in GroundTruth.sim_time and ground_truth.csv."""
     from hil_sim.robot_process import LoopIO, RobotLoop
 
-    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "clock": "realtime", "duration": 0.15,
-                                        "publish_images": False})
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "clock": "realtime", "duration": 0.3,
+                                        "publish_images": False, "out_dir": str(tmp_path)})
     clock = {"now": 100.0}
     starts: list[float] = []
+    stamps: list[float] = []
+    truth: list[m.GroundTruth] = []
 
     class IO(LoopIO):
         def joint_state(self, msg: m.JointState) -> None:
             starts.append(clock["now"])
-            if msg.seq == 10:
-                clock["now"] += 0.1              # the machine stalls for 100 ms
+            stamps.append(msg.stamp)
+            if len(starts) == 11:
+                clock["now"] += 0.1              # the machine stalls for 100 ms after period 10
+
+        def ground_truth(self, msg: m.GroundTruth) -> None:
+            truth.append(msg)
 
     def sleep(dt: float) -> bool:
         clock["now"] += dt
@@ -239,4 +247,12 @@ def test_realtime_stall_is_logged_and_re_anchored_without_a_burst(tmp_path, capl
     assert np.allclose(gaps[:10], PERIOD)                     # paced before
     assert gaps[10] == pytest.approx(0.1)                     # the stall itself
     assert np.allclose(gaps[11:], PERIOD)                     # paced after: no burst of missed periods
-    assert loop.stats.periods == 30                           # simulated time is not skipped either
+    assert stamps == starts                                   # bus stamps: the monotonic clock at capture
+    sim = np.array([g.sim_time for g in truth[:-1]])          # (the last one is the final state at exit)
+    assert np.allclose(np.diff(sim)[:10], PERIOD)
+    assert np.diff(sim)[10] == pytest.approx(0.1)             # the world lived through the stall
+    assert [g.stamp for g in truth[:-1]] == starts
+    assert loop.stats.periods == 60                           # the whole simulated duration ...
+    gt = read_ground_truth(tmp_path / "ground_truth.csv")
+    assert len(gt) == 61 and np.allclose(np.diff(gt.t), PERIOD)   # ... with a row per period, from t = 0
+    assert gt.t[0] == 0.0

@@ -32,7 +32,8 @@ def encode_raw(raw: dict) -> bytes:
 
 def wrong_version(msg: m.Message) -> bytes:
     raw = raw_of(msg)
-    raw["schema"] = raw["schema"].split("/")[0] + "/2"
+    name, version = raw["schema"].split("/")
+    raw["schema"] = f"{name}/{int(version) + 1}"
     return encode_raw(raw)
 
 

@@ -41,6 +41,10 @@ def config_from_args(args: argparse.Namespace, *, clock: str | None = None) -> R
     """The RunConfig the options describe; a bad value is a UserError (one line, exit 2)."""
     check_out_dir(args.out)
     try:
+        from ballplate.faults import check_faults
+
+        specs = [FaultSpec.parse(f) for f in args.fault]
+        check_faults(specs, clock or getattr(args, "clock", "lockstep"))
         return RunConfig.build(
             args.scenario, controller=args.controller, planner=args.planner,
             start=parse_point(args.start, "--start") if args.start is not None else None,
@@ -48,7 +52,7 @@ def config_from_args(args: argparse.Namespace, *, clock: str | None = None) -> R
             goal_rotation=parse_rotation(args.goal_rotation) if args.goal_rotation is not None else None,
             driver=args.driver, clock=clock or getattr(args, "clock", "lockstep"), seed=args.seed,
             duration=getattr(args, "duration", None), out_dir=args.out or "",
-            faults=[FaultSpec.parse(f) for f in args.fault])
+            faults=specs)
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
 
@@ -58,6 +62,8 @@ def register(sub) -> None:
                        description="Start the Zenoh router, the robot, the servo and the high level, run the "
                                    "scenario to its end, then write report.json, figures and recording.rrd.")
     add_stack_arguments(p)
+    p.add_argument("--secure", action="store_true",
+                   help="user/password authentication + access control at the router (<out>/secure/)")
     p.set_defaults(func=run)
 
 
@@ -65,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from ballplate.launcher import Launcher, summary_lines
 
     cfg = config_from_args(args)
-    res = Launcher(cfg).run()
+    res = Launcher(cfg, secure=getattr(args, "secure", False)).run()
     out = sys.stdout if res.exit_code == 0 else sys.stderr
     for line in summary_lines(res):
         print(line, file=out)

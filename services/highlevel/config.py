@@ -51,7 +51,13 @@ class HighLevelConfig:
     gains: dict[str, float] = field(default_factory=dict)   # empty: the paper's gains for the controller
     trajectory: dict[str, Any] = field(default_factory=dict)  # limits of the time law (trajectory module)
     max_tilt: float = math.radians(10.0)  # allocation limit (the servo clamps to its own too)
-    rate_feedforward: bool = True         # send the setpoint's rate (last change / frame period) for the servo
+    rate_feedforward: bool = False        # send the setpoint's rate (last change / frame period) for the servo.
+    # Off by default: that rate is a backward difference of the controller's output, i.e. of the filtered
+    # velocity's noise times the velocity gain, and the servo extrapolates it up to a frame ahead. With the
+    # IPBC's regulation gains (velocity gain ~1.9x the PID's) it sustained a ~3.3 Hz plate limit cycle
+    # (+-2 deg) in the full stack, where the ball on a rotating plate is non-minimum phase above ~14 rad/s
+    # (x'' = 5/7 g pitch - rho pitch''): regulation steady state 2.2 mm instead of 0.16 mm (pybullet). Without
+    # it Test 1/2 track no worse (path deviation 0.5-0.9 mm either way).
     # ---- orientation correction (beyond the paper)
     orientation_tolerance: float = 0.15   # d_r above which a settled ball gets a correction maneuver
     correction_planner: Literal["paper", "shortest"] = "shortest"
@@ -77,6 +83,13 @@ class HighLevelConfig:
     checkpoint_every: int = 25            # frames between checkpoints (0: never)
     resume: bool = True                   # resume from <run_dir>/checkpoint.json if it is from this run
     resume_max_gap: float = 60.0          # s between the checkpoint and our first frame, at most, to resume
+    timing_log: str = ""                  # bench: at exit, write per-frame times (time.monotonic) to this JSON
+                                          # file: image stamp, frame start, setpoint published, its seq ("": off)
+    stats_file: str = ""                  # at exit, write rejection counters here (ballplate.faults; "": off)
+    # ---- standalone (a container without the launcher): the service itself ends the run
+    exit_when_done: bool = False          # leave when the maneuver is done: exit 0; stopped (SIGTERM) earlier or
+                                          # max_duration reached first: exit 1 (compose's --exit-code-from sees it)
+    max_duration: float = 0.0             # s of bus time after the first frame to give up (0: no cap)
     station: StationConfig = field(default_factory=StationConfig)
     params: BallPlateParams = field(default_factory=BallPlateParams)
     bus: dict[str, Any] = field(default_factory=dict)
@@ -108,6 +121,8 @@ class HighLevelConfig:
                 raise ConfigError(f"{n} must be >= 0")
         if self.odometry_min_step < 0:
             raise ConfigError("odometry_min_step must be >= 0")
+        if not (math.isfinite(self.max_duration) and self.max_duration >= 0):
+            raise ConfigError("max_duration must be >= 0 (0: no cap)")
         # the sub-configurations of other modules: build them once here so a bad value fails at load time
         from ballplate_common.control import IPBCGains, PIDGains
         from ballplate_common.trajectory import TrajectoryLimits

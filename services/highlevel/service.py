@@ -9,7 +9,8 @@ Phases::
 
     acquiring --(filter converged on a ball at rest)--> planning --> tracking --(trajectory over)--> settling
     settling --(settled, orientation error > tolerance)--> correcting --> settling --(settled)--> done
-    any active phase --(no measurement for coast_limit)--> stopped (level setpoints)
+    any active phase --(no measurement for coast_limit)--> stopped (level setpoints; the ball is held
+                                                             where it is seen again)
     any active phase --(servo watchdog tripped / servo gone)--> stopped (no setpoints at all)
 
 (active: tracking, correcting, settling, done; acquiring only ever asks for a level plate.)
@@ -192,6 +193,7 @@ class HighLevel:
         self.reference_point: np.ndarray | None = None
         self.tracking_error = 0.0
         self.resumed_from: float | None = None
+        self.hold_point: np.ndarray | None = None    # stopped: where the ball is held (None: level plate)
         self._pending_estimator_state: dict[str, Any] | None = None
         self._resume_candidate: dict[str, Any] | None = None
         self._started = False
@@ -239,8 +241,10 @@ class HighLevel:
         self.save_checkpoint(stamp)
 
     def stop(self, reason: str, stamp: float, command_level: bool) -> None:
-        """End the maneuver: hold the plate level ourselves, or leave the plate to the servo entirely."""
+        """End the maneuver: keep commanding ourselves (``command_level``: a level plate, and the ball held where
+        it is seen again, see :meth:`_hold_setpoint`), or leave the plate to the servo entirely."""
         self.command = command_level
+        self.hold_point = None
         self._set_phase("stopped", reason, stamp)
 
     # ------------------------------------------------------------------ inputs other than frames
@@ -296,7 +300,7 @@ class HighLevel:
 
     def on_servo_status(self, st: msgs.ServoStatus, available: float) -> bool:
         """Queue a servo status; it is looked at by the first frame stamped after ``available`` (in the frame
-        clock: the status's stamp in lockstep, its arrival mapped onto the image clock in realtime)."""
+        clock: the status's stamp, simulated time in lockstep, the monotonic clock in realtime)."""
         vals = (st.plate_roll, st.plate_pitch, st.setpoint_age)
         if not all(math.isfinite(v) for v in vals) or abs(st.plate_roll) > 0.6 or abs(st.plate_pitch) > 0.6 \
                 or st.rejected < 0 or st.clamped < 0 or st.setpoint_age < -1.0:
@@ -336,8 +340,8 @@ class HighLevel:
 
         ``images`` None means a frame time passed without a stereo pair (then ``stamp`` is required);
         ``joint_state`` is the latest one stamped at or before the images (None: the nominal plate pose).
-        ``stamp`` is the frame time, by default the images' capture stamp (realtime passes its arrival
-        time on our monotonic clock: the robot's clock may pause when it stalls, ours does not).
+        ``stamp`` is the frame time, by default the images' capture stamp (on the bus clock: simulated time in
+        lockstep, the monotonic clock in realtime); the setpoint is stamped with it.
         """
         if images is not None:
             if not self.check_images(images):
@@ -391,7 +395,7 @@ class HighLevel:
         # while acquiring we only ask for a level plate, which is what a tripped servo does: keep asking
         self.reference_point = None
         if self.phase == "stopped":
-            return self._setpoint(stamp, 0.0, 0.0) if self.command else None
+            return self._hold_setpoint(est, stamp, dt) if self.command else None
 
         if self.phase == "acquiring":
             if self.estimator is None:
@@ -408,7 +412,9 @@ class HighLevel:
             self._set_phase("planning", "", stamp)
             if not self._plan_main(est, stamp):
                 return self._setpoint(stamp, 0.0, 0.0)
-        assert est is not None
+        if est is None:   # resumed into an active phase before the calibration came: the servo's watchdog holds
+            self.detail = "waiting for the stereo calibration"
+            return None
 
         if est.coasting_for > cfg.coast_limit:
             self.stop(f"vision lost for {est.coasting_for:.2f} s (coast limit {cfg.coast_limit:.2f} s)", stamp,
@@ -442,6 +448,27 @@ class HighLevel:
         self.last_allocation_saturated = alloc.saturated
         self.reference_point = np.asarray(q_d, float)
         self.tracking_error = float(np.linalg.norm(est.position - q_d))
+        return self._setpoint(stamp, alloc.roll, alloc.pitch, dt)
+
+    def _hold_setpoint(self, est: Estimate | None, stamp: float, dt: float) -> msgs.PlateSetpoint:
+        """Stopped by us (vision lost, planning failed): a level plate while the ball is not seen; once it is
+        (a fused measurement), regulate it to rest where it was first seen again and keep it there, closed loop
+        (a ball left rolling on a level plate would roll off). Level again after ``coast_limit`` s blind."""
+        if est is not None and est.accepted and self.hold_point is None:
+            h = self.params.workspace_half - 0.03
+            self.hold_point = np.clip(np.asarray(est.position, float), -h, h)
+            self.detail = (self.detail + f"; holding the ball at ({self.hold_point[0]:.3f}, "
+                           f"{self.hold_point[1]:.3f})")[:200]
+            log.info("t=%.3f stopped: ball seen, holding it at %s", stamp, np.round(self.hold_point, 4).tolist())
+        if self.hold_point is None or est is None or not est.valid or est.coasting_for > self.cfg.coast_limit:
+            return self._setpoint(stamp, 0.0, 0.0)
+        z = np.zeros(2)
+        u = self.controller.update(est.position, self.M * est.velocity, self.hold_point, z, z, max(dt, 0.0),
+                                   saturated=self.last_allocation_saturated)
+        alloc = allocate(u, self.params, self.cfg.max_tilt)
+        self.last_allocation_saturated = alloc.saturated
+        self.reference_point = self.hold_point.copy()
+        self.tracking_error = float(np.linalg.norm(est.position - self.hold_point))
         return self._setpoint(stamp, alloc.roll, alloc.pitch, dt)
 
     def _settle_update(self, est: Estimate, stamp: float) -> bool:
@@ -604,6 +631,7 @@ class HighLevel:
             "maneuver": None if self.maneuver is None else self.maneuver.to_dict(),
             "plan_record": self.plan_record,
             "controller": _controller_state(self.controller),
+            "hold_point": None if self.hold_point is None else [float(v) for v in self.hold_point],
         }
 
     def save_checkpoint(self, stamp: float) -> None:
@@ -633,6 +661,8 @@ class HighLevel:
             ref = ConstantReference(self.goal) if mnv["kind"] == "regulation" else PathTrajectory(W, self.limits)
             self.maneuver = Maneuver(mnv["kind"], W, float(mnv["t0"]), ref)
         _restore_controller(self.controller, d["controller"])
+        hp = d.get("hold_point")
+        self.hold_point = None if hp is None else np.asarray(hp, float).reshape(2)
         self.last_stamp = float(d["stamp"])
         self.last_image_stamp = d["image_stamp"]
         if self.phase == "planning":   # killed between planning and tracking: plan again
@@ -672,9 +702,13 @@ class HighLevelService:
         self.joint_states: collections.deque[msgs.JointState] = collections.deque(maxlen=64)
         self.images: dict[float, msgs.StereoImagePair] = {}
         self.last_frame: float | None = None
+        self.first_frame: float | None = None     # bus time of the first frame (max_duration counts from it)
         self.last_frame_had_images = False
         self.arrivals: dict[float, float] = {}   # realtime: image stamp -> our monotonic arrival time
         self.frame_times: collections.deque[float] = collections.deque(maxlen=5000)   # s of work per pair
+        # bench (config.timing_log): (image stamp, monotonic at the frame's start and after its setpoint's put,
+        # the setpoint's seq and stamp)
+        self.timing: list[tuple[float, float, float, int, float]] | None = [] if config.timing_log else None
         self.clock = LockstepParticipant(node, config.name) if config.clock == "lockstep" else None
         self._stop = threading.Event()
         self._calib_thread = threading.Thread(target=self._query_calibration, daemon=True)
@@ -712,14 +746,19 @@ class HighLevelService:
         else:
             js = self.joint_states[-1] if self.joint_states else None
         t0 = time.perf_counter()
+        t_start = time.monotonic() if self.timing is not None else 0.0
         sp = self.core.on_frame(images, js, stamp)
         if self.core.last_stamp != stamp:   # refused (stale)
             return
         if images is not None:
             self.frame_times.append(time.perf_counter() - t0)
         self.last_frame, self.last_frame_had_images = stamp, images is not None
+        if self.first_frame is None:
+            self.first_frame = stamp
         if sp is not None:
             self.sp_pub.put(sp)
+            if self.timing is not None and images is not None:
+                self.timing.append((images.stamp, t_start, time.monotonic(), sp.seq, sp.stamp))
         if self.core.last_estimate_msg is not None:
             self.est_pub.put(self.core.last_estimate_msg)
         if self.core.last_status is not None:
@@ -748,9 +787,8 @@ class HighLevelService:
                 else:
                     self.joint_states.append(ev.msg)
         elif name == keys.SERVO_STATUS.name:
-            # lockstep: its stamp (simulated time); realtime: its arrival on our clock (the frame clock)
-            avail = ev.msg.stamp if self.clock is not None else time.monotonic()
-            self.core.on_servo_status(ev.msg, avail)
+            # its stamp, on the bus clock like our frames (lockstep: simulated time; realtime: the monotonic clock)
+            self.core.on_servo_status(ev.msg, ev.msg.stamp)
         elif name == keys.STEREO_CALIBRATION.name:
             self.core.set_calibration(ev.msg)
         elif name == keys.NODE_ALIVE.name:
@@ -784,8 +822,20 @@ class HighLevelService:
                     pass
                 if self.clock is None:
                     self._realtime_frame()
+                if self.cfg.exit_when_done and self.finished():
+                    break
         finally:
             self._stop.set()
+
+    def finished(self) -> str | None:
+        """Standalone end (``exit_when_done``): "done", "max_duration" or None (keep running)."""
+        if self.core.phase == "done":
+            return "done"
+        cap = self.cfg.max_duration
+        if cap and self.first_frame is not None and self.last_frame is not None \
+                and self.last_frame - self.first_frame >= cap - 1e-9:
+            return "max_duration"
+        return None
 
 
     def _realtime_frame(self) -> None:
@@ -799,10 +849,12 @@ class HighLevelService:
                 break
         if self.images:
             newest = max(self.images)
-            img, arrived = self.images[newest], self.arrivals.get(newest, time.monotonic())
+            img = self.images[newest]
             self.images.clear()
             self.arrivals.clear()
-            self.frame(img, max(arrived, (self.last_frame or -math.inf) + 1e-6))
+            # the frame time is the pair's capture stamp (the robot stamps it with the monotonic clock, ours too):
+            # the setpoint carries it, so the servo can measure the latency capture -> setpoint
+            self.frame(img, img.stamp)
             return
         now = time.monotonic()
         if self.frame_due_without_images(now):
@@ -822,17 +874,28 @@ def run(config: HighLevelConfig) -> int:
                  config.run_dir or "-")
         service.run(stop)
         service.lifecycle("finalized", service.core.phase)
+        if service.timing is not None:
+            Path(config.timing_log).write_text(json.dumps({"clock": config.clock, "frames": service.timing}))
         c = service.core
         ft = np.asarray(service.frame_times) * 1e3
         timing = (f", work per stereo pair {np.median(ft):.1f} ms median, {np.percentile(ft, 99):.1f} ms p99, "
                   f"{ft.max():.1f} ms max") if ft.size else ""
         log.info("high level stopping in phase %s: %d frames, %d rejected (own %d), %d corrections%s", c.phase,
                  c.frames, c.rejected_total, c.rejected, c.corrections, timing)
+        if config.stats_file:
+            from ballplate.faults import write_stats
+
+            write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.guard.rejected,
+                        phase=c.phase, resumed_from=c.resumed_from)
     finally:
         if service is not None:
             service.core.save_checkpoint(service.core.last_stamp or 0.0)
             service.core.close()
         node.close()
+    if config.exit_when_done and service.core.phase != "done":   # the run's verdict is our exit status
+        why = "max_duration reached" if service.finished() == "max_duration" else "stopped by a signal"
+        log.error("maneuver not finished (%s, phase %s): exit 1", why, service.core.phase)
+        return 1
     return 0
 
 

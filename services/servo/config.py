@@ -140,6 +140,9 @@ class ServoConfig:
     ik_iterations: int = 20
     ik_nullspace_gain: float = 0.2         # pull towards the station's home posture in the IK's nullspace
     status_every: int = 1                  # publish SERVO_STATUS every N ticks
+    timing_log: str = ""                   # bench: at exit, write tick and setpoint-arrival times
+                                           # (time.monotonic) to this JSON file ("": off)
+    stats_file: str = ""                   # at exit, write rejection counters here (ballplate.faults; "": off)
     station: StationConfig = field(default_factory=StationConfig)
     params: BallPlateParams = field(default_factory=BallPlateParams)
     bus: dict[str, Any] = field(default_factory=dict)   # BusConfig overrides (endpoints, namespace, ...)

@@ -81,6 +81,9 @@ class ServoCore:
         self.ik_failures = 0
         self.trips = 0
         self.trip_times: list[float] = []   # clock time of each watchdog trip
+        self.latency = -1.0                 # s from the stamp of the setpoint in use to our first tick with it
+        self.max_setpoint_age = 0.0         # largest setpoint age seen while following setpoints (watchdog sizing)
+        self.latencies: list[float] = []    # every setpoint's (the end-to-end latency capture -> servo)
         self.reject_reasons: dict[str, int] = {}
 
     # ------------------------------------------------------------------ inputs
@@ -127,6 +130,9 @@ class ServoCore:
         if usable:
             newest = max(usable, key=lambda p: p.msg.stamp)
             self.setpoint, self._setpoint_since = newest.msg, newest.available
+            self.latency = max(0.0, now - newest.msg.stamp)
+            if len(self.latencies) < 100_000:
+                self.latencies.append(self.latency)
             self._pending = [p for p in self._pending if p.msg.stamp > newest.msg.stamp]
 
     # ------------------------------------------------------------------ the tick
@@ -141,6 +147,8 @@ class ServoCore:
         self.last_step = self.now = now
         self._take_setpoints(now)
         age = self.setpoint_age(now)
+        if self.setpoint is not None and not self.tripped and math.isfinite(age):
+            self.max_setpoint_age = max(self.max_setpoint_age, age)
 
         target_rate = np.zeros(2)
         if self.setpoint is None:
@@ -247,7 +255,9 @@ class ServoCore:
             stamp=self.now, seq=self.seq, mode=self.mode, watchdog_tripped=self.tripped,
             plate_roll=float(self.tilt[0]), plate_pitch=float(self.tilt[1]),
             setpoint_age=-1.0 if math.isinf(age) else max(0.0, float(age)),
-            rejected=self.rejected + extra_rejected, clamped=self.clamped)
+            rejected=self.rejected + extra_rejected, clamped=self.clamped,
+            setpoint_stamp=-1.0 if self.setpoint is None else float(self.setpoint.stamp),
+            latency=float(self.latency))
 
 
 # ---------------------------------------------------------------------------------------------- bus
@@ -331,6 +341,8 @@ class ServoService:
         self.ticks_guard = TickGuard(logger=log)
         self.stalls = 0
         self.ticks = 0
+        # bench (config.timing_log): tick times and setpoint arrivals (seq, stamp, arrival), time.monotonic()
+        self.timing: dict[str, list] | None = {"ticks": [], "setpoints": []} if config.timing_log else None
 
     @property
     def rejected_outside_core(self) -> int:
@@ -344,6 +356,8 @@ class ServoService:
     def handle(self, ev: Any) -> None:
         if ev.key_name == keys.PLATE_SETPOINT.name:
             available = ev.msg.stamp if self.cfg.clock == "lockstep" else time.monotonic()
+            if self.timing is not None:
+                self.timing["setpoints"].append((ev.msg.seq, ev.msg.stamp, time.monotonic()))
             self.core.offer_setpoint(ev.msg, available)
         elif ev.key_name == keys.JOINT_STATE.name:
             self.core.on_joint_state(ev.msg)
@@ -353,6 +367,8 @@ class ServoService:
                 self.clock.ack(ev.msg)
 
     def tick(self, now: float) -> None:
+        if self.timing is not None:
+            self.timing["ticks"].append(now if self.cfg.clock == "realtime" else time.monotonic())
         cmd = self.core.step(now)
         if cmd is not None:
             self.cmd_pub.put(cmd)
@@ -397,10 +413,23 @@ def run(config: ServoConfig) -> int:
                  config.watchdog_timeout * 1e3, math.degrees(config.max_tilt))
         service.run(stop)
         service.lifecycle("finalized")
+        if service.timing is not None:
+            Path(config.timing_log).write_text(json.dumps({"clock": config.clock, **service.timing}))
         c = service.core
         log.info("servo stopping: %d ticks, %d rejected (+%d at the bus), %d clamped, %d joint-limited, "
                  "%d IK failures, %d watchdog trips, %d stalls", service.ticks, c.rejected,
                  node.rejections.total, c.clamped, c.joint_limited, c.ik_failures, c.trips, service.stalls)
+        if c.latencies:
+            lat = np.asarray(c.latencies) * 1e3
+            log.info("setpoint latency (image capture -> first servo tick using it): %.1f ms median, %.1f ms p99, "
+                     "%.1f ms max over %d setpoints; largest setpoint age while tracking %.0f ms (watchdog %.0f ms)",
+                     np.median(lat), np.percentile(lat, 99), lat.max(), lat.size, c.max_setpoint_age * 1e3,
+                     config.watchdog_timeout * 1e3)
+        if config.stats_file:
+            from ballplate.faults import write_stats
+
+            write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.ticks_guard.rejected,
+                        clamped=c.clamped, watchdog_trips=c.trip_times, stalls=service.stalls)
     finally:
         node.close()
     return 0
