@@ -215,16 +215,21 @@ step "compose config" "$COMPOSE" "${COMPOSE_ARGS[@]}" config --quiet
 # ------------------------------------------------------------------ 7. run to a verdict
 # podman 4.3 schedules healthchecks with systemd timers; without systemd (containers, CI) nobody runs them
 # and `depends_on: service_healthy` would wait forever. Run them ourselves, once a second, while starting.
+# And a state sync every second: conmon's exit command (`podman container cleanup`) sometimes leaves an
+# exited container "stopped" for minutes (seen under load), and compose waits for its "died" event meanwhile;
+# `ps --sync` reads conmon's exit file and emits it.
 HC_PID=""
-if [ ! -S /run/systemd/private ]; then
-  ( while :; do
+NO_SYSTEMD=0; [ -S /run/systemd/private ] || NO_SYSTEMD=1
+( while :; do
+    if [ "$NO_SYSTEMD" = 1 ]; then
       for c in $(podman ps --filter health=starting --format '{{.Names}}' 2>/dev/null); do
         podman healthcheck run "$c" >/dev/null 2>&1 || true
       done
-      sleep 1
-    done ) &
-  HC_PID=$!
-fi
+    fi
+    podman ps -a -q --sync >/dev/null 2>&1 || true
+    sleep 1
+  done ) &
+HC_PID=$!
 RC=0
 IP_FORWARD_BEFORE="$(cat /proc/sys/net/ipv4/ip_forward)"
 compose_up() {
@@ -236,8 +241,12 @@ if [ -n "$HC_PID" ]; then kill "$HC_PID" 2>/dev/null; wait "$HC_PID" 2>/dev/null
 for s in router robot servo high-level; do
   "$COMPOSE" "${COMPOSE_ARGS[@]}" logs --no-color --no-log-prefix "$s" >"$RUN_DIR/logs/$s.log" 2>&1 || true
 done
-"$COMPOSE" "${COMPOSE_ARGS[@]}" ps -a --format '{{.Service}} {{.State}} {{.ExitCode}}' \
-  >"$RUN_DIR/logs/exit-codes.txt" 2>&1 || true
+# exit codes from podman itself (compose's ps reports 0 for a container podman still has as "stopped")
+podman ps -a --sync -q >/dev/null 2>&1 || true
+for id in $(podman ps -a -q --filter label=com.docker.compose.project=ballplate 2>/dev/null); do
+  podman inspect --format '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}' \
+    "$id" 2>/dev/null || true
+done >"$RUN_DIR/logs/exit-codes.txt"
 compose_down() { "$COMPOSE" "${COMPOSE_ARGS[@]}" down --volumes --timeout 20 >>"$RUN_DIR/logs/compose-down.log" 2>&1; }
 step "compose down" compose_down
 if [ "$SMOKE" = 1 ] && [ "$RC" = 0 ]; then

@@ -347,7 +347,10 @@ def test_paper_test_1_across_containers(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("deploy/podman-run.sh needs root (rootful podman)")
     compose_binary()
-    env = {**os.environ, "BALLPLATE_PODMAN_WORK": str(tmp_path / "podman"), "PYTHON": sys.executable}
+    import tempfile
+
+    work = Path(tempfile.mkdtemp(prefix="bp-podman-", dir="/tmp"))    # podman's state: a short path of its own
+    env = {**os.environ, "BALLPLATE_PODMAN_WORK": str(work), "PYTHON": sys.executable}
     script = ["bash", str(DEPLOY / "podman-run.sh")]
     try:
         ok = subprocess.run(script + ["--secure", "--keep-images", "--run-dir", str(tmp_path / "t1")],
@@ -356,9 +359,14 @@ def test_paper_test_1_across_containers(tmp_path):
         capped = subprocess.run(script + ["--driver", "kinematic", "--duration", "2", "--run-dir",
                                           str(tmp_path / "capped")], capture_output=True, text=True,
                                 timeout=2400, env=env)
+        storage_left = (work / "storage").exists()
+        shutil.rmtree(work, ignore_errors=True)
     assert ok.returncode == 0, ok.stderr[-4000:]
     rep = json.loads((tmp_path / "t1" / "report.json").read_text())
     m = rep["metrics"]
+    print(f"\ncontainers Test 1: {rep['status']} ({rep['end_reason']}), final position error "
+          f"{m.get('final_position_error')}, d_r {m.get('final_orientation_error')}, path deviation "
+          f"{m.get('max_path_deviation')}; timings {rep['container_timings']}")
     assert rep["status"] == "completed" and rep["end_reason"].startswith("high level done"), rep["end_reason"]
     assert rep["config"]["scenario"] == "paper-test-1" and rep["config"]["driver"] == "pybullet"
     assert m["ball_on_plate"] and m["final_position_error"] <= 0.005, m
@@ -371,4 +379,4 @@ def test_paper_test_1_across_containers(tmp_path):
     assert rep2["status"] == "failed" and "never done" in rep2["end_reason"]
     assert rep2["processes"]["high-level"]["returncode"] == 1
     assert "maneuver not finished (max_duration reached" in (tmp_path / "capped" / "logs" / "high-level.log").read_text()
-    assert not (tmp_path / "podman" / "storage").exists()              # every image and container removed
+    assert not storage_left                                            # every image and container removed

@@ -17,8 +17,6 @@ unsecured router: there the plate and the arm do follow it, so the secured check
 from __future__ import annotations
 
 import io
-import math
-import os
 import signal
 import threading
 import time
@@ -36,8 +34,6 @@ from ballplate_common import messages as m
 from ballplate_common.station import StationConfig
 
 from .conftest import free_port
-
-pytestmark = pytest.mark.e2e
 
 ROGUE_SEQ = 1_000_000                  # every rogue message carries seq >= this (legit ones stay far below)
 ROGUE_TILT = (0.15, -0.15)             # rad (roll, pitch): distinctive, within the servo's 10 deg limit
@@ -137,6 +133,8 @@ class Rogue:
         self._thread.start()
 
     def _on_tick(self, ev) -> None:
+        if ev.msg.seq >= ROGUE_SEQ:   # its own fake ticks (a session delivers its puts to itself, locally)
+            return
         with self._lock:
             self._tick = ev.msg
             self.ticks_seen += 1
@@ -264,6 +262,7 @@ def _short_stack(tmp_path: Path, secured: bool) -> dict:
     return out
 
 
+@pytest.mark.e2e
 def test_control_the_rogue_moves_the_plate_and_the_arm_of_an_unsecured_stack(tmp_path):
     """Without access control the same rogue (no credentials needed) tilts the plate and moves the arm: the
     checks of the secured runs can see a breach."""
@@ -273,6 +272,7 @@ def test_control_the_rogue_moves_the_plate_and_the_arm_of_an_unsecured_stack(tmp
     assert out["rogue_seen"].get(keys.PLATE_SETPOINT.name, 0) > 0 and out["rogue_seen"].get(keys.JOINT_COMMAND.name, 0) > 0
 
 
+@pytest.mark.e2e
 def test_the_same_rogue_with_another_services_credentials_moves_nothing(tmp_path):
     out = _short_stack(tmp_path, secured=True)
     assert out["setpoints_sent"] >= 500 and out["periods_meanwhile"] >= 300, out     # it really tried, long enough
@@ -283,22 +283,23 @@ def test_the_same_rogue_with_another_services_credentials_moves_nothing(tmp_path
 
 
 # ------------------------------------------------------------------ the paper's Test 1 under attack
-@pytest.mark.slow
-def test_paper_test_1_on_a_secured_stack_under_attack(tmp_path):
-    """Test 1 (kinematic driver, lockstep) with every process authenticated as itself, while rogues try to
-    move the arm and the plate, tick the clock, ack for the servo, fake "done" and a lockstep participant."""
+def _test1_under_attack(tmp_path: Path, secured: bool) -> dict:
+    """Test 1 (kinematic driver, lockstep) on the full stack while rogues attack it all along: the high
+    level's credentials (secured) for the arm and the clock, the servo's for the plate, and attempts without
+    any credentials. Unsecured (the control), the same rogues connect without credentials."""
     run_dir = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    sec = security.write_secure_config(run_dir / "secure")
+    sec = security.write_secure_config(run_dir / "secure") if secured else None
     cfg = RunConfig.build("paper-test-1", driver="kinematic", out_dir=str(run_dir))
-    launcher = Launcher(cfg, progress=io.StringIO(), record=False, router_listen=endpoint, secure=sec)
+    launcher = Launcher(cfg, progress=io.StringIO(), record=False, router_listen=endpoint,
+                        secure=sec if secured else False)
     result: dict = {}
     runner = threading.Thread(target=lambda: result.update(res=launcher.run()), daemon=True)
     runner.start()
     anonymous: dict = {}
     stop_anon = threading.Event()
     rogues: list[Rogue] = []
-    obs = None
+    obs = anon = None
     try:
         wait_router(endpoint, sec)
         obs = Observer(bus_as(endpoint, sec, "launcher"))
@@ -314,23 +315,47 @@ def test_paper_test_1_on_a_secured_stack_under_attack(tmp_path):
         assert not runner.is_alive(), "the run did not end"
     finally:
         stop_anon.set()
+        if anon is not None:
+            anon.join(10)
         for r in rogues:
             r.close()
         if obs is not None:
             obs.close()
     res = result["res"]
+    print(f"\n{'secured' if secured else 'UNSECURED'}: rogues {[(r.node.name, r.ticks_seen, r.sent) for r in rogues]};"
+          f" anonymous {anonymous}; observer counts {obs.counts}, rogue messages seen {obs.rogue_seen}, "
+          f"participants {obs.participants}; Test 1 {res.status} ({res.end_reason})")
+    return {"res": res, "obs": obs, "rogues": rogues, "anonymous": anonymous, "run_dir": run_dir}
+
+
+def targets_met(res) -> bool:
+    """Test 1's targets: ended by the high level's done, ball on the plate, final position error <= 5 mm,
+    orientation error <= 0.05 rad, path deviation <= 10 mm."""
+    met = res.report["metrics"]
+    return (res.status == "completed" and res.end_reason.startswith("high level done") and bool(met.get("ball_on_plate"))
+            and met.get("final_position_error", 1.0) <= 0.005 and met.get("final_orientation_error", 1.0) <= 0.05
+            and met.get("max_path_deviation", 1.0) <= 0.010)
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_paper_test_1_on_a_secured_stack_under_attack(tmp_path):
+    """Every process authenticated as itself; the rogues try to move the arm and the plate, tick the clock,
+    ack for the servo, fake joint states, "done" and a lockstep participant. Nothing of it has any effect."""
+    out = _test1_under_attack(tmp_path, secured=True)
+    res, obs, rogues, anonymous = out["res"], out["obs"], out["rogues"], out["anonymous"]
     met = res.report["metrics"]
     # the rogues were connected (valid credentials), read the clock and kept sending all along
     for r in rogues:
         assert r.ticks_seen > 1000, (r.node.name, r.ticks_seen)
         assert all(v > 1000 for v in r.sent.values()) and set(r.sent) == (r.attacks - {"fake_participant"}), r.sent
-    assert anonymous.get("attempts", 0) >= 3 and anonymous.get("connected", 0) == 0, anonymous
+    assert anonymous.get("attempts", 0) >= 3 and anonymous.get("refused") == anonymous["attempts"], anonymous
     # nothing of theirs reached any subscriber; no fake lockstep participant
     assert obs.rogue_seen == {}, obs.rogue_seen
     assert obs.participants == {"servo", "high-level"}, obs.participants
     assert obs.n(keys.JOINT_COMMAND.name) > 1000 and obs.n(keys.PLATE_SETPOINT.name) > 100
     # the world never followed them: plate angles (ground truth) and joint states
-    gt = report.read_csv(run_dir / "ground_truth.csv", report.GROUND_TRUTH_COLUMNS)
+    gt = report.read_csv(out["run_dir"] / "ground_truth.csv", report.GROUND_TRUTH_COLUMNS)
     tilt_dist = np.maximum(np.abs(gt["plate_roll"] - ROGUE_TILT[0]), np.abs(gt["plate_pitch"] - ROGUE_TILT[1]))
     assert len(gt["t"]) > 1000 and float(np.min(tilt_dist)) > 0.1, float(np.min(tilt_dist))
     assert float(np.max(np.abs(np.r_[gt["plate_roll"], gt["plate_pitch"]]))) < 0.08
@@ -338,14 +363,25 @@ def test_paper_test_1_on_a_secured_stack_under_attack(tmp_path):
         q_dist = min(float(np.max(np.abs(q - ROGUE_Q))) for _, q in obs.joint_states)
         n_js = len(obs.joint_states)
     assert n_js > 1000 and q_dist > 0.2, q_dist
+    print(f"closest plate tilt to the rogue's: {float(np.min(tilt_dist)):.3f} rad; closest arm posture: "
+          f"{q_dist:.3f} rad; metrics "
+          f"{ {k: met.get(k) for k in ('final_position_error', 'final_orientation_error', 'max_path_deviation')} }")
     # and the legitimate services did their job: Test 1 met its targets, ended by the real "done"
-    assert res.status == "completed" and res.end_reason.startswith("high level done"), (res.status, res.end_reason)
-    assert met["ball_on_plate"], met
-    assert met["final_position_error"] <= 0.005, met
-    assert met["final_orientation_error"] <= 0.05, met
-    assert met["max_path_deviation"] <= 0.010, met
+    assert targets_met(res), (res.status, res.end_reason, met)
     assert res.report["rejections"].get("high-level", {}).get("rejected", 0) == 0
     assert res.report["rejections"].get("servo", {}).get("rejected", 0) == 0
+
+
+@pytest.mark.e2e
+def test_control_the_same_attack_breaks_test_1_on_an_unsecured_stack(tmp_path):
+    """The checks above can fail: on an unsecured router the same rogues (no credentials needed) reach the
+    subscribers, register their fake participant and Test 1 misses its targets."""
+    out = _test1_under_attack(tmp_path, secured=False)
+    res, obs, anonymous = out["res"], out["obs"], out["anonymous"]
+    assert anonymous.get("connected", 0) >= 1, anonymous
+    assert obs.rogue_seen.get(keys.JOINT_COMMAND.name, 0) > 0 and obs.rogue_seen.get(keys.PLATE_SETPOINT.name, 0) > 0
+    assert "ghost" in obs.participants, obs.participants
+    assert not targets_met(res), (res.status, res.end_reason, res.report["metrics"])
 
 
 def launcher_env(sec: security.SecureStack, name: str) -> dict[str, str]:
