@@ -221,6 +221,9 @@ class FaultInjector:
     def __init__(self, faults: Iterable[FaultSpec], clock: str, stack: Any, mon: Any, bus: Any):
         self.faults = list(faults)
         self.clock, self.stack, self.mon, self.bus = clock, stack, mon, bus
+        # a lockstep participant (exact timing, restarts hold the clock); not on a secured stack, where the
+        # launcher's identity may not ack the clock: there it polls the ground-truth time as in realtime
+        self.participant = clock == "lockstep" and getattr(stack, "secure", None) is None
         self.records: list[dict[str, Any]] = []
         for f in self.faults:
             rec = asdict(f)
@@ -237,9 +240,12 @@ class FaultInjector:
         self._present: set[str] = set()      # lockstep participants whose token is up
         self._timers: list[threading.Thread] = []
         self._last_seq = -1
+        self._next_tick: list[Any] = []      # lockstep: work for the next tick (a restart's start)
         self.stopped_at: float | None = None
         self.stopped_detail = ""
         self.rejections: dict[str, int] = {}
+        self._gt_window: list[tuple[float, float]] | None = None   # stall: ground truth (wall, sim) after SIGCONT
+        self.period = 0.005
 
     @property
     def active(self) -> bool:
@@ -257,8 +263,10 @@ class FaultInjector:
             return
         from .bus import Node
 
+        if any(f.kind == "stall" for f in self.faults) and getattr(self.mon, "node", None) is not None:
+            self.mon.node.subscribe(keys.GROUND_TRUTH, self._on_ground_truth)
         self.node = Node(NAME, self.bus, logger=log).open()
-        if self.clock == "lockstep":
+        if self.participant:
             self.node.watch_liveliness(keys.CLOCK_PARTICIPANT, self._on_participant)
             self.node.subscribe(keys.CLOCK_TICK, lambda ev: self._ticks.put(ev.msg))
             self._ack = self.node.publisher(keys.CLOCK_ACK, node=NAME)
@@ -292,6 +300,11 @@ class FaultInjector:
             self.node.close()
             self.node = None
 
+    def _on_ground_truth(self, ev: Any) -> None:   # Zenoh thread
+        w = self._gt_window
+        if w is not None:
+            w.append((time.monotonic(), float(ev.msg.driver_time)))
+
     def _on_participant(self, ev: Any) -> None:   # Zenoh thread
         name = ev.key.rsplit("/", 1)[-1]
         with self._cv:
@@ -324,10 +337,13 @@ class FaultInjector:
             if tick.seq <= self._last_seq:
                 continue
             self._last_seq = tick.seq
+            deferred, self._next_tick = self._next_tick, []
+            for fn in deferred:
+                fn(tick.stamp)
             for i in self._due(tick.stamp):
                 self._inject(i, tick.stamp)
             self._ack.put(msgs.ClockAck(stamp=tick.stamp, seq=tick.seq, participant=NAME))
-            if not self._pending:
+            if not self._pending and not self._next_tick:
                 log.info("faults: all process faults injected at t=%.3f; leaving the clock", tick.stamp)
                 self._withdraw()
                 self._stop.wait()     # stay alive: see close()
@@ -355,7 +371,13 @@ class FaultInjector:
         try:
             if f.kind in ("kill", "restart"):
                 self._kill(rec, child, t)
-                if f.kind == "restart":
+                if f.kind == "restart" and self.participant and _param(f, "wait", 1.0) > 0:
+                    # start it at the next tick: the robot takes the snapshot of whom to wait for at each tick;
+                    # one that re-registers under the same name while the robot waits for the tick it was
+                    # killed in would be waited for on that tick, which it never received (30 s stall)
+                    self._wait_presence(rec["target"], False, 5.0)
+                    self._next_tick.append(lambda t_next: self._restart(f, rec, child, t_next))
+                elif f.kind == "restart":
                     self._restart(f, rec, child, t)
             elif f.kind == "stall":
                 self._stall(f, rec, child, t)
@@ -374,10 +396,9 @@ class FaultInjector:
         from .launcher import ChildProcess
 
         name = rec["target"]
-        hold = self.clock == "lockstep" and _param(f, "wait", 1.0) > 0
+        hold = self.participant and _param(f, "wait", 1.0) > 0
         timeout = _param(f, "timeout", 25.0)
-        if hold:   # the robot drops the dead participant first: the new one is a new registration
-            self._wait_presence(name, False, 5.0)
+        before = self.mon.lifecycle.get(name)
         wall0 = time.monotonic()
         new = ChildProcess(old.spec, self.stack.run_dir, self.stack.child_env(old.spec))
         self.stack.children[name] = new
@@ -385,6 +406,14 @@ class FaultInjector:
         self._ev(rec, t, "started again", pid=new.pid)
         if hold:
             back = self._wait_presence(name, True, timeout, alive=lambda: new.running)
+            # ... and until its "active" lifecycle message is through: it was sent after every declaration of the
+            # new process, so the router routes the next tick to its subscriber (a tick published between its
+            # token and its subscription reaching the router would be lost: the clock would wait 30 s for it)
+            while back and new.running and time.monotonic() - wall0 < timeout:
+                m = self.mon.lifecycle.get(name)
+                if m is not None and m is not before and m.state == "active":
+                    break
+                time.sleep(0.005)
             wall = round(time.monotonic() - wall0, 3)
             if back:
                 self._ev(rec, t, "registered with the clock (clock held meanwhile)", wall_s=wall)
@@ -398,27 +427,36 @@ class FaultInjector:
         pid, d = child.pid, float(f.duration or 0.0)
         sim0, wall0 = self.mon.last_stamp, time.monotonic()
         os.kill(pid, signal.SIGSTOP)
-        self._ev(rec, t, "SIGSTOP", pid=pid, wall_s=d)
+        self._ev(rec, t, "SIGSTOP", pid=pid, wall_s=d, unix_time=round(time.time(), 3))
 
         def resume() -> None:
             self._release.wait(d)       # a stopping launcher cuts the stall short (its SIGTERM needs SIGCONT)
+            window: list[tuple[float, float]] = []
+            self._gt_window = window
             try:
                 os.kill(pid, signal.SIGCONT)
             except ProcessLookupError:
+                self._gt_window = None
                 return
             wall_c, sim_c = time.monotonic(), self.mon.last_stamp
-            self._ev(rec, sim_c, "SIGCONT", pid=pid, stopped_wall_s=round(wall_c - wall0, 3))
+            self._ev(rec, sim_c, "SIGCONT", pid=pid, stopped_wall_s=round(wall_c - wall0, 3),
+                     unix_time=round(time.time(), 3))
             self._release.wait(1.0)
-            wall1, sim1 = time.monotonic(), self.mon.last_stamp
-            if sim0 is not None and sim_c is not None and sim1 is not None:
-                rec["outcome"].update({
-                    "stopped_wall_s": wall_c - wall0,
-                    "sim_advanced_while_stopped": sim_c - sim0,
-                    "after_resume_wall_s": wall1 - wall_c,
-                    "sim_advanced_after_resume": sim1 - sim_c,
-                })
+            self._gt_window = None
+            wall1 = time.monotonic()
+            o = rec["outcome"]
+            o.update({"stopped_wall_s": wall_c - wall0, "after_resume_wall_s": wall1 - wall_c,
+                      "ground_truth_msgs_after_resume": len(window)})
+            if sim0 is not None and sim_c is not None:
+                o["sim_advanced_while_stopped"] = sim_c - sim0
+            if window:
+                sims = np.array([w[1] for w in window])
+                o.update({"sim_advanced_after_resume": float(sims[-1] - (sim_c if sim_c is not None else sims[0])),
+                          "largest_sim_step_after_resume": float(np.max(np.diff(sims))) if len(sims) > 1 else 0.0})
 
         th = threading.Thread(target=resume, name="faults-stall", daemon=True)
+        self.period = float(self.stack.children["robot"].spec.config.get("period", 0.005)) \
+            if "robot" in self.stack.children else 0.005
         self._timers.append(th)
         th.start()
 
@@ -437,7 +475,8 @@ class FaultInjector:
         st = mon.status
         if st is not None and st.phase == "stopped" and self.stopped_at is None and any(
                 r["injected"] or r["kind"] == "vision-blackout" for r in self.records):
-            self.stopped_at, self.stopped_detail = st.stamp, st.detail
+            to_sim = getattr(mon, "_sim_time", lambda s: s)      # realtime: bus stamps are the monotonic clock
+            self.stopped_at, self.stopped_detail = to_sim(st.stamp), st.detail
         if t is None:
             return None
         for f, rec in zip(self.faults, self.records):
@@ -460,9 +499,12 @@ class FaultInjector:
         """Measure each fault's outcome from the records; (records, status, end reason) with a safe-stop
         whose outcome was not safe turned into ``failed``."""
         rec_data = _Records(Path(run_dir), end_time)
+        if config.get("clock") == "realtime":
+            # estimates.csv is on the high level's (monotonic) clock there, not on the simulated one
+            rec_data.est = None
         for f, rec in zip(self.faults, self.records):
             try:
-                rec["outcome"].update(outcome(f, rec, rec_data, self.mon, config))
+                rec["outcome"].update(outcome(f, rec, rec_data, self.mon, config, self.period))
             except Exception as exc:   # a missing record is reported, never fatal
                 log.exception("fault outcome of %s", f.spec)
                 rec["outcome"]["error"] = f"{type(exc).__name__}: {exc}"
@@ -569,7 +611,8 @@ def _phase_times(est: dict[str, np.ndarray] | None, t0: float) -> dict[str, Any]
     return out
 
 
-def outcome(f: FaultSpec, rec: dict[str, Any], r: _Records, mon: Any, config: dict[str, Any]) -> dict[str, Any]:
+def outcome(f: FaultSpec, rec: dict[str, Any], r: _Records, mon: Any, config: dict[str, Any],
+            period: float = 0.005) -> dict[str, Any]:
     """What fault ``f`` did, measured from the records (simulated times)."""
     T = rec["t_injected"] if rec["t_injected"] is not None else f.at
     out: dict[str, Any] = {}
@@ -597,9 +640,11 @@ def outcome(f: FaultSpec, rec: dict[str, Any], r: _Records, mon: Any, config: di
     elif f.kind == "restart":
         out.update(_restart_outcome(rec, r, T))
     elif f.kind == "vision-blackout":
-        out.update(_blackout_outcome(f, r, T))
+        out.update(_blackout_outcome(f, r, T, out.get("ball_on_plate_after")))
+        if out.get("frames_withheld"):
+            rec["injected"], rec["t_injected"] = True, out.get("first_withheld")
     elif f.kind == "stall":
-        out.update(_stall_outcome(f, rec, r))
+        out.update(_stall_outcome(f, rec, r, period))
     return out
 
 
@@ -656,7 +701,7 @@ def _restart_outcome(rec: dict[str, Any], r: _Records, T: float) -> dict[str, An
     return out
 
 
-def _blackout_outcome(f: FaultSpec, r: _Records, T: float) -> dict[str, Any]:
+def _blackout_outcome(f: FaultSpec, r: _Records, T: float, on: bool | None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     robot = r.stats.get("robot", {})
     wins = [w for w in robot.get("image_blackouts", []) if abs(w.get("from", -1) - T) < 1e-6]
@@ -673,7 +718,6 @@ def _blackout_outcome(f: FaultSpec, r: _Records, T: float) -> dict[str, Any]:
         t = est["t"]
         out["measurements_during_blackout"] = int(((t >= T) & (t < T + f.duration) & np.isfinite(est["meas_x"])).sum())
         out["first_measurement_after"] = _first(t, (t >= T + f.duration) & np.isfinite(est["meas_x"]))
-    on = out.get("ball_on_plate_after")
     out["ok"] = bool(on) if on is not None else None
     out["verdict"] = ("ball stayed on the plate" if on else "the ball left the plate") + \
         (f"; high level stopped the maneuver {stop - T:.3f} s into the blackout" if stop is not None
@@ -681,23 +725,34 @@ def _blackout_outcome(f: FaultSpec, r: _Records, T: float) -> dict[str, Any]:
     return out
 
 
-def _stall_outcome(f: FaultSpec, rec: dict[str, Any], r: _Records) -> dict[str, Any]:
+def _stall_outcome(f: FaultSpec, rec: dict[str, Any], r: _Records, period: float) -> dict[str, Any]:
+    """Logged stalls of the victim and whether the missed time came out in a burst: in the wall second after
+    the SIGCONT the launcher should receive about one ground truth per period (the robot may simulate the
+    missed time silently, which shows as one large step of simulated time, or pause the world, but it must not
+    publish the missed periods back to back)."""
     out: dict[str, Any] = {}
     name = rec["target"]
     text = r.log(name)
     if name == "robot":
-        late = [float(x) for x in re.findall(r"started ([0-9.]+) ms late \(stall\), re-anchoring", text)]
+        late = [float(x) for x in re.findall(r"started ([0-9.]+) ms late \(stall\)", text)]
     else:
-        late = [float(x) for x in re.findall(r"timer stalled ([0-9.]+) ms", text)]
+        late = [float(x) for x in re.findall(r"stalled ([0-9.]+) ms", text)]
     out["logged_stalls"] = len(late)
     out["longest_logged_stall_ms"] = max(late) if late else None
+    T = rec["t_injected"]
+    if r.gt is not None and T is not None:
+        t = r.gt["t"][r.gt["t"] >= T - 1e-9]
+        if len(t) > 1:
+            out["largest_row_gap_after"] = float(np.max(np.diff(t)))
     o = rec["outcome"]
-    if "sim_advanced_after_resume" in o:
-        # a burst replay would advance the simulated time by about the stall within a few ms of the SIGCONT
-        out["burst_after_resume"] = bool(o["sim_advanced_after_resume"] > o["after_resume_wall_s"] + 0.25)
+    if "ground_truth_msgs_after_resume" in o:
+        nominal = o["after_resume_wall_s"] / period
+        o_n = o["ground_truth_msgs_after_resume"]
+        out["burst_after_resume"] = bool(o_n > 1.5 * nominal + 10)
         out["ok"] = not out["burst_after_resume"]
-        out["verdict"] = (f"no burst: simulated time advanced {o['sim_advanced_after_resume']:.3f} s in the "
-                          f"{o['after_resume_wall_s']:.3f} s of wall time after the stall")
+        out["verdict"] = (("burst: " if out["burst_after_resume"] else "no burst: ")
+                          + f"{o_n} ground-truth messages in the {o['after_resume_wall_s']:.2f} s after the stall "
+                          f"(nominal {nominal:.0f})")
     return out
 
 
@@ -721,7 +776,8 @@ def _templates(joint_names: list[str]) -> dict[str, msgs.Message]:
         msgs.StereoCalibrationMsg(stamp=0.5, left=intr, right=intr, world_from_left=eye, world_from_right=eye),
         msgs.StereoImagePair(stamp=0.5, width=16, height=16, left=bytes(256), right=bytes(256)),
         msgs.GroundTruth(stamp=0.5, position=[0.0, 0.0, 0.035], quaternion=[1.0, 0, 0, 0], plate_roll=0.0,
-                         plate_pitch=0.0),
+                         plate_pitch=0.0, **({"sim_time": 0.5} if "sim_time" in msgs.GroundTruth.__struct_fields__
+                                             else {})),
         msgs.PlateSetpoint(stamp=0.5, roll=0.0, pitch=0.0),
         msgs.ServoStatus(stamp=0.5, mode="tracking", watchdog_tripped=False, plate_roll=0.0, plate_pitch=0.0,
                          setpoint_age=0.0, rejected=0, clamped=0),
@@ -759,24 +815,24 @@ def _set(d: Any, path: tuple, value: Any) -> Any:
 
 # out-of-range values per schema (beyond what the schema's validate() accepts)
 _RANGE: dict[str, list[dict[str, Any]]] = {
-    "ClockTick/1": [{"period": 0.0}, {"period": 5.0}, {"period": -0.005}],
-    "ClockAck/1": [{"participant": ""}, {"participant": "x" * 100}],
-    "LifecycleState/1": [{"node": ""}, {"node": "n" * 100}, {"detail": "d" * 5000}],
-    "JointState/1": [{"name": []}, {"name": ["j"] * 40, "position": [0.0] * 40, "velocity": [0.0] * 40,
+    "ClockTick": [{"period": 0.0}, {"period": 5.0}, {"period": -0.005}],
+    "ClockAck": [{"participant": ""}, {"participant": "x" * 100}],
+    "LifecycleState": [{"node": ""}, {"node": "n" * 100}, {"detail": "d" * 5000}],
+    "JointState": [{"name": []}, {"name": ["j"] * 40, "position": [0.0] * 40, "velocity": [0.0] * 40,
                                     "effort": [0.0] * 40}, {"position": [0.0]}],
-    "JointCommand/1": [{"position": [10.0] * 7}, {"velocity": [100.0] * 7}, {"position": []},
+    "JointCommand": [{"position": [10.0] * 7}, {"velocity": [100.0] * 7}, {"position": []},
                        {"position": [0.0] * 7, "velocity": [0.0] * 3}],
-    "StereoCalibration/1": [{"world_from_left": [1.0] * 15}, {"left": {"width": 5, "height": 5, "fx": 50.0, "fy": 50.0,
+    "StereoCalibration": [{"world_from_left": [1.0] * 15}, {"left": {"width": 5, "height": 5, "fx": 50.0, "fy": 50.0,
                                                                         "cx": 2.0, "cy": 2.0, "distortion": []}},
                             {"right": {"width": 64, "height": 48, "fx": -50.0, "fy": 50.0, "cx": 32.0, "cy": 24.0,
                                        "distortion": []}}],
-    "StereoImagePair/1": [{"width": 8, "height": 8, "left": bytes(64), "right": bytes(64)},
+    "StereoImagePair": [{"width": 8, "height": 8, "left": bytes(64), "right": bytes(64)},
                           {"left": bytes(10)}, {"width": 10000}],
-    "GroundTruth/1": [{"position": [0.0, 0.0]}, {"quaternion": [1.0, 0.0, 0.0, 0.0, 0.0]}],
-    "PlateSetpoint/1": [{"roll": 0.6}, {"pitch": -1.0}, {"roll_rate": 20.0}, {"pitch_rate": -11.0}],
-    "ServoStatus/1": [{"plate_roll": 1.0}, {"setpoint_age": -5.0}, {"rejected": -1}, {"clamped": -3}],
-    "BallEstimate/1": [{"orientation": [1.0] * 8}],
-    "HighLevelStatus/1": [{"progress": 1.5}, {"progress": -0.1}, {"tracking_error": -1.0}, {"segment": -1},
+    "GroundTruth": [{"position": [0.0, 0.0]}, {"quaternion": [1.0, 0.0, 0.0, 0.0, 0.0]}, {"sim_time": -1.0}],
+    "PlateSetpoint": [{"roll": 0.6}, {"pitch": -1.0}, {"roll_rate": 20.0}, {"pitch_rate": -11.0}],
+    "ServoStatus": [{"plate_roll": 1.0}, {"setpoint_age": -5.0}, {"rejected": -1}, {"clamped": -3}],
+    "BallEstimate": [{"orientation": [1.0] * 8}],
+    "HighLevelStatus": [{"progress": 1.5}, {"progress": -0.1}, {"tracking_error": -1.0}, {"segment": -1},
                           {"reference": [0.0, 0.0, 0.0]}, {"rejected": -2}, {"orientation_error": 4.0}],
 }
 _TYPE_ERRORS = [{"stamp": "soon"}, {"seq": 1.5}, {"seq": "x"}, {"stamp": None}]
@@ -797,7 +853,7 @@ def flood_payloads(schema: str, count: int, rng: np.random.Generator, templates:
     others = [m for s, m in templates.items() if s != schema]
     floats = _float_paths(base)
     out: list[tuple[bytes, str, str]] = []
-    cats = list(CATEGORIES) + (["service_range"] if schema == "JointState/1" else [])
+    cats = list(CATEGORIES) + (["service_range"] if schema.startswith("JointState/") else [])
     k = 0
     while len(out) < count:
         cat = cats[k % len(cats)]
@@ -808,8 +864,9 @@ def flood_payloads(schema: str, count: int, rng: np.random.Generator, templates:
         elif cat == "truncated":
             p = enc[: int(rng.integers(0, len(enc)))]
         elif cat == "wrong_version":
-            name = schema.split("/")[0]
-            p = msgspec.msgpack.encode({**base, "schema": f"{name}/{int(rng.choice([0, 2, 3, 99]))}"})
+            name, v = schema.split("/")[0], int(schema.split("/")[1])
+            others_v = [x for x in (0, v - 1, v + 1, v + 2, 99) if x != v and x >= 0]
+            p = msgspec.msgpack.encode({**base, "schema": f"{name}/{others_v[int(rng.integers(len(others_v)))]}"})
         elif cat == "wrong_schema":
             p = msgs.encode(others[int(rng.integers(len(others)))])
         elif cat in ("nan", "infinite"):
@@ -818,7 +875,7 @@ def flood_payloads(schema: str, count: int, rng: np.random.Generator, templates:
             p = msgspec.msgpack.encode(_set(base, path, v))
         elif cat == "out_of_range":
             choices = [{"stamp": -float(rng.uniform(1, 1e6))}, {"seq": -int(rng.integers(1, 1000))},
-                       *_RANGE.get(schema, [])]
+                       *_RANGE.get(schema.split("/")[0], [])]
             p = msgspec.msgpack.encode({**base, **choices[int(rng.integers(len(choices)))]})
         elif cat == "wrong_type":
             p = msgspec.msgpack.encode({**base, **_TYPE_ERRORS[int(rng.integers(len(_TYPE_ERRORS)))]})

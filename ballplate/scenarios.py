@@ -213,7 +213,8 @@ class FaultSpec:
     def parse(cls, text: str) -> "FaultSpec":
         m = FAULT_RE.match(text.strip())
         if not m:
-            raise ScenarioError(f"--fault {text!r}: expected KIND[:TARGET][@T[+D]][:key=value,...]")
+            raise ScenarioError(f"--fault {text!r}: expected KIND[@T][:key=value,...], with KIND:TARGET and T+D "
+                                f"where they apply (e.g. kill:high-level@5, vision-blackout@4+0.5)")
         if m["target"] is not None and m["target"] not in SERVICES:
             raise ScenarioError(f"--fault {text!r}: unknown target {m['target']!r} (choose from {', '.join(SERVICES)})")
         at = None if m["at"] is None else cls._time(m["at"], "time", text)

@@ -226,6 +226,8 @@ class RobotLoop:
         self._timing: list[tuple[float, float, float]] | None = [] if config.timing_log else None
         self.monotonic: Callable[[], float] = time.monotonic      # realtime pacing clock (tests inject one)
         self._wall: float | None = None     # realtime: the bus (monotonic) time of the current driver instant
+        self._schedule: tuple[float, int] | None = None   # realtime: (monotonic time, period) of the anchor
+        self.clock_anchors: list[tuple[float, float]] = []   # realtime: (driver time, bus time) at each anchor
         self.sleep: Callable[[float], bool] = self.stop.wait       # sleep; True if stopped meanwhile
         driver.listeners.append(lambda state, detail: self._publish_lifecycle())
 
@@ -298,8 +300,8 @@ class RobotLoop:
         d = self.driver
         try:
             if d.state in ("inactive", "active"):
-                if self.cfg.clock == "realtime":
-                    self._wall = self.monotonic()
+                if self._schedule is not None:
+                    self._wall = self._nominal(self.stats.periods)
                 self._record()        # the final state, at the end time
                 self.stats.sim_time = d.now()
             if d.state == "active":
@@ -313,6 +315,11 @@ class RobotLoop:
         finally:
             if self._writer is not None:
                 self._writer.close()
+            if self.clock_anchors and self.cfg.out_dir is not None:
+                # realtime: bus stamp -> simulated time (t of ground_truth.csv) is t = sim + (stamp - bus) from
+                # the latest anchor before the stamp (figures map estimates.csv onto ground_truth.csv with it)
+                Path(self.cfg.out_dir, "clock.json").write_text(json.dumps(
+                    {"clock": "realtime", "anchors": [[a, b] for a, b in self.clock_anchors]}) + "\n")
             if self._timing is not None and self.cfg.timing_log:
                 Path(self.cfg.timing_log).write_text(json.dumps({"clock": self.cfg.clock, "frames": self._timing}))
             if self._node_state != "error":
@@ -412,9 +419,21 @@ class RobotLoop:
             k += 1
             self.stats.periods = k
 
+    def _nominal(self, k: int) -> float:
+        """Realtime: the monotonic time at which period ``k`` is due, i.e. the instant the simulated state of
+        period ``k`` stands for (stamps from it keep a constant offset to the simulated time between anchors,
+        even when a late period is run back to back with the next ones)."""
+        anchor, k_anchor = self._schedule
+        return anchor + (k - k_anchor) * self.cfg.period
+
+    def _anchor(self, wall: float, k: int) -> None:
+        self._schedule = (wall, k)
+        self.clock_anchors.append((self.driver.now(), wall))
+
     def _run_realtime(self) -> None:
         period, k = self.cfg.period, 0
-        anchor, k_anchor = self.monotonic(), 0
+        self._anchor(self.monotonic(), 0)
+        anchor, k_anchor = self._schedule
         while not self._done():
             deadline = anchor + (k - k_anchor) * period
             now = self.monotonic()
@@ -428,7 +447,8 @@ class RobotLoop:
                 n_max = int(self.cfg.max_catch_up / period + 1e-9)
                 k = self._catch_up(k, min(missed, n_max))
                 if missed > n_max:                          # too long: the world pauses for the rest
-                    anchor, k_anchor = now, k
+                    self._anchor(now, k)
+                    anchor, k_anchor = self._schedule
                     log.warning("realtime: period %d started %.1f ms late (stall): simulated %.0f ms of it, "
                                 "re-anchoring", k, late * 1e3, n_max * period * 1e3)
                 else:
@@ -436,7 +456,7 @@ class RobotLoop:
                                 "period(s) without publishing", k, late * 1e3, missed)
                 if self._done():
                     break
-            self._wall = self.monotonic()
+            self._wall = self._nominal(k)
             self._publish_state(k)
             self._apply_command()
             self._advance()

@@ -290,7 +290,7 @@ def test_short_blackout_coasts_long_blackout_stops_level(tmp_path, arm):
     assert loop.hl.phase == "stopped"
 
 
-def test_servo_watchdog_or_disappearance_stops_commanding(tmp_path, arm):
+def test_servo_watchdog_stops_the_maneuver_and_brakes_the_ball_and_a_gone_servo_gets_no_commands(tmp_path, arm):
     cfg = make_test1_config(tmp_path)
     loop = Loop(arm, cfg, BallSim(TEST1["start"]))
     # an old trip (before our first setpoint + grace, e.g. left over from a restart) is ignored
@@ -304,12 +304,22 @@ def test_servo_watchdog_or_disappearance_stops_commanding(tmp_path, arm):
     assert loop.step() is not None and loop.hl.phase == "acquiring"
     loop.run_until(lambda lp: lp.hl.phase == "tracking", 5.0)
     assert loop.hl.command
+    loop.run_until(lambda lp: False, 2.0)                  # well into the first segment
     t = loop.t
     loop.hl.on_servo_status(m.ServoStatus(stamp=t, mode="leveling", watchdog_tripped=True, plate_roll=0.01,
                                           plate_pitch=0.0, setpoint_age=0.1, rejected=0, clamped=0), t)
+    speed0 = float(np.linalg.norm(loop.sim.v))
+    assert speed0 > 0.02                                   # the ball is rolling along the plan
     sp = loop.step()
-    assert sp is None and loop.hl.phase == "stopped" and "watchdog" in loop.hl.detail
-    assert all(loop.step() is None for _ in range(5))
+    assert loop.hl.phase == "stopped" and "watchdog" in loop.hl.detail
+    # the servo is still there (our setpoints came late): the ball is braked to rest where it was seen and
+    # held there, instead of being left rolling on a level plate towards the edge
+    assert sp is not None
+    hold = loop.hl.hold_point.copy()
+    assert np.linalg.norm(hold - loop.sim.q) < 0.01
+    loop.run_until(lambda lp: False, 6.0)
+    assert all(s is not None for s in loop.setpoints[-250:]) and loop.hl.phase == "stopped"
+    assert np.linalg.norm(loop.sim.v) < 0.005 and np.linalg.norm(loop.sim.q - hold) < 0.01
 
     loop2 = Loop(arm, make_test1_config(tmp_path / "b"), BallSim(TEST1["start"]))
     loop2.hl.on_servo_alive(True)

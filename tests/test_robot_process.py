@@ -247,11 +247,11 @@ def test_realtime_stall_is_logged_and_lived_through_without_a_burst(tmp_path, ca
     assert np.allclose(gaps[:10], PERIOD)                     # paced before
     assert gaps[10] == pytest.approx(0.1)                     # the stall itself
     assert np.allclose(gaps[11:], PERIOD)                     # paced after: no burst of missed periods
-    assert stamps == starts                                   # bus stamps: the monotonic clock at capture
+    assert np.allclose(stamps, starts, rtol=0, atol=1e-9)     # bus stamps: the monotonic clock at capture
     sim = np.array([g.sim_time for g in truth[:-1]])          # (the last one is the final state at exit)
     assert np.allclose(np.diff(sim)[:10], PERIOD)
     assert np.diff(sim)[10] == pytest.approx(0.1)             # the world lived through the stall
-    assert [g.stamp for g in truth[:-1]] == starts
+    assert np.allclose([g.stamp for g in truth[:-1]], starts, rtol=0, atol=1e-9)
     assert loop.stats.periods == 60                           # the whole simulated duration ...
     gt = read_ground_truth(tmp_path / "ground_truth.csv")
     assert len(gt) == 61 and np.allclose(np.diff(gt.t), PERIOD)   # ... with a row per period, from t = 0

@@ -181,6 +181,24 @@ def test_setpoint_stamped_at_the_tick_waits_for_the_next_one(arm):
     assert core.setpoint is not None and core.setpoint.stamp == 0.010 and core.mode == "tracking"
 
 
+def test_status_reports_the_setpoint_stamp_and_its_latency(arm):
+    """Realtime: a setpoint carries the capture stamp of the image it came from; the servo reports it and the
+    latency to its first tick with it (capture -> vision -> controller -> servo) on its status."""
+    core = make_core(arm, clock="realtime")
+    st = core.status()
+    assert (st.setpoint_stamp, st.latency) == (-1.0, -1.0)           # none yet
+    core.offer_setpoint(m.PlateSetpoint(stamp=1000.000, roll=0.01, pitch=0.0), available=1000.031)
+    core.step(1000.030)
+    assert core.status().setpoint_stamp == -1.0                       # not arrived yet at that tick
+    core.step(1000.035)
+    st = m.decode(m.ServoStatus, m.encode(core.status()))
+    assert st.setpoint_stamp == 1000.0 and st.latency == pytest.approx(0.035)
+    assert st.setpoint_age == pytest.approx(0.004)                    # the watchdog counts from its arrival
+    core.step(1000.040)
+    assert core.status().latency == pytest.approx(0.035)              # the first tick's, kept
+    assert core.latencies == [pytest.approx(0.035)]
+
+
 def test_commands_do_not_depend_on_arrival_order(arm):
     sps = [m.PlateSetpoint(stamp=k * 0.02, roll=0.03 * math.sin(k), pitch=0.02 * math.cos(k)) for k in range(20)]
 

@@ -12,7 +12,13 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from ballplate.cli import UserError
     from ballplate_common.keys import key_table
+
+    ns = args.namespace
+    if not ns or any(not c or c != c.strip() or set(c) & set("*$#?") for c in ns.split("/")):
+        raise UserError(f"--namespace {ns!r} is not a key expression prefix (non-empty chunks separated by '/', "
+                        "no wildcards '*', '$', '#', '?')")
 
     table = key_table(args.namespace)
     if args.json:

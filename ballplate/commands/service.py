@@ -7,6 +7,7 @@ pybullet import, and vice versa).
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 
 SERVICES: dict[str, str] = {
@@ -36,6 +37,12 @@ def run(args) -> int:
     path = Path(args.config)
     if not path.is_file():
         raise UserError(f"config file {args.config} not found")
+    try:   # every service's config is one JSON object: say so before a service trips over anything else
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: not a JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object, got {type(data).__name__}")
     module, _, func = SERVICES[args.name].partition(":")
     try:
         entry = getattr(importlib.import_module(module), func)

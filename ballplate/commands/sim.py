@@ -5,6 +5,7 @@ robot process's own IK, the ball rolling from rest; writes ``DIR/ground_truth.cs
 from __future__ import annotations
 
 import math
+import os
 
 
 def _pair(text: str, what: str) -> tuple[float, float]:
@@ -39,6 +40,10 @@ def run(args) -> int:
 
     roll, pitch = _pair(args.hold_tilt, "--hold-tilt")
     bx, by = _pair(args.ball_start, "--ball-start")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0 (got {args.seed})")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UserError(f"--out {args.out} exists and is not a directory")
     if not (math.isfinite(args.duration) and 0 < args.duration <= 3600):
         raise UserError(f"--duration must be in (0, 3600] s (got {args.duration})")
     if max(abs(roll), abs(pitch)) > math.radians(10):

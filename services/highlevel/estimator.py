@@ -90,16 +90,21 @@ class BallEstimator:
 
     def mean_speed(self, stamp: float) -> float:
         """Displacement of the filtered position over the last ``rest_window`` s of fused frames, per second
-        (inf if those frames do not cover most of the window, e.g. after a gap)."""
-        old = None
+        (inf if those frames do not cover most of the window, e.g. after a gap). When the frames inside the
+        window fall short only because the one at its start is missing (realtime skips frames that waited behind
+        a slow one), the last fused frame before the window is taken, up to two windows back."""
+        old = before = None
         for t, p in reversed(self.history):
             if t < stamp - self.rest_window - 1e-9:
+                before = (t, p)
                 break
             old = (t, p)
         if old is None or not self.history:
             return math.inf
         t_new, p_new = self.history[-1]
         span = t_new - old[0]
+        if span < 0.8 * self.rest_window and before is not None and t_new - before[0] <= 2 * self.rest_window:
+            old, span = before, t_new - before[0]   # realtime: the frame at the window's start was skipped
         if span < 0.8 * self.rest_window:
             return math.inf
         return float(np.linalg.norm(p_new - old[1])) / span

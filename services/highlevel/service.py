@@ -11,7 +11,9 @@ Phases::
     settling --(settled, orientation error > tolerance)--> correcting --> settling --(settled)--> done
     any active phase --(no measurement for coast_limit)--> stopped (level setpoints; the ball is held
                                                              where it is seen again)
-    any active phase --(servo watchdog tripped / servo gone)--> stopped (no setpoints at all)
+    any active phase --(servo watchdog tripped)--> stopped (the servo is there: the ball is braked to rest
+                                                   where it is seen and held, as after vision loss)
+    any active phase --(servo gone)--> stopped (no setpoints at all)
 
 (active: tracking, correcting, settling, done; acquiring only ever asks for a level plate.)
 
@@ -55,6 +57,9 @@ log = logging.getLogger("ballplate.high-level")
 ACTIVE = ("tracking", "correcting", "settling", "done")   # phases in which the ball is being controlled
 CSV_COLUMNS = ("t", "x", "y", "vx", "vy", "meas_x", "meas_y", "meas_z", "ref_x", "ref_y", "roll", "pitch", "phase")
 MAX_RATE_FF = 2.0   # rad/s: the setpoint's rate feed-forward is clipped to this
+# Realtime: capture -> arrival of a stereo pair here is ~10 ms median (render, transport) but reaches 50-100 ms
+# when this 2-core machine stalls or is loaded (measured: p99 of capture -> servo ~100 ms under load)
+REALTIME_IMAGE_LATENCY = 0.1
 
 
 class ConstantReference:
@@ -388,9 +393,12 @@ class HighLevel:
         cfg = self.cfg
         why = self._servo_check(stamp)
         if why is not None and self.phase in ACTIVE:
-            self.stop(why, stamp, command_level=False)
-        elif why is not None and self.phase == "stopped" and self.command:   # (after a blackout) leave it to the servo
-            self.command = False
+            # A watchdog trip means our setpoints came late, not that the servo is gone: left alone, the ball
+            # would roll on the level plate and off it, so it is braked to rest where it is seen and held there
+            # (the servo follows setpoints again as soon as they arrive). Servo gone: nothing to command.
+            self.stop(why, stamp, command_level=self.servo_alive)
+        elif why is not None and self.phase == "stopped" and self.command and not self.servo_alive:
+            self.command = False   # (holding the ball after a blackout or a trip) the servo is gone
             self.detail = why
         # while acquiring we only ask for a level plate, which is what a tripped servo does: keep asking
         self.reference_point = None
@@ -451,9 +459,10 @@ class HighLevel:
         return self._setpoint(stamp, alloc.roll, alloc.pitch, dt)
 
     def _hold_setpoint(self, est: Estimate | None, stamp: float, dt: float) -> msgs.PlateSetpoint:
-        """Stopped by us (vision lost, planning failed): a level plate while the ball is not seen; once it is
-        (a fused measurement), regulate it to rest where it was first seen again and keep it there, closed loop
-        (a ball left rolling on a level plate would roll off). Level again after ``coast_limit`` s blind."""
+        """Stopped by us (vision lost, planning failed, a servo watchdog trip): a level plate while the ball is
+        not seen; once it is (a fused measurement), regulate it to rest where it was first seen again and keep
+        it there, closed loop (a ball left rolling on a level plate would roll off). Level again after
+        ``coast_limit`` s blind."""
         if est is not None and est.accepted and self.hold_point is None:
             h = self.params.workspace_half - 0.03
             self.hold_point = np.clip(np.asarray(est.position, float), -h, h)
@@ -764,11 +773,18 @@ class HighLevelService:
         if self.core.last_status is not None:
             self.status_pub.put(self.core.last_status)
 
+    def _blackout_wait(self) -> float:
+        """s after the last frame time at which a frame without images is due. Realtime adds
+        ``REALTIME_IMAGE_LATENCY``: frame times are capture stamps, and a pair arrives its render and transport
+        later; a frame without images stamped at the missing pair's capture time must not come before that pair
+        could still arrive, or the pair would be stale when it does."""
+        wait = self.cfg.frame_period * (1.5 if self.last_frame_had_images else 1.0)
+        return wait + (REALTIME_IMAGE_LATENCY if self.clock is None else 0.0)
+
     def frame_due_without_images(self, now: float) -> bool:
         if self.last_frame is None:
             return True
-        wait = self.cfg.frame_period * (1.5 if self.last_frame_had_images else 1.0)
-        return now - self.last_frame >= wait - 1e-9
+        return now - self.last_frame >= self._blackout_wait() - 1e-9
 
     def handle(self, ev: Event) -> None:
         name = ev.key_name
@@ -815,7 +831,7 @@ class HighLevelService:
             while not stop.is_set():
                 timeout = 0.1
                 if self.clock is None and self.last_frame is not None:
-                    timeout = min(timeout, max(0.0, self.last_frame + 1.5 * self.cfg.frame_period - time.monotonic()))
+                    timeout = min(timeout, max(0.0, self.last_frame + self._blackout_wait() - time.monotonic()))
                 try:
                     self.handle(self.node.events.get(timeout=timeout))
                 except queue.Empty:
@@ -858,7 +874,10 @@ class HighLevelService:
             return
         now = time.monotonic()
         if self.frame_due_without_images(now):
-            self.frame(None, now)
+            # stamped at the missing pair's expected capture time, not now: a late pair captured after that
+            # instant is still used (a frame stamped now would make it stale)
+            stamp = now if self.last_frame is None else min(now, self.last_frame + self.cfg.frame_period)
+            self.frame(None, stamp)
 
 
 def run(config: HighLevelConfig) -> int:

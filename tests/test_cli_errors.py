@@ -1,0 +1,194 @@
+"""Every entry point of the installed ``ballplate`` command refuses bad arguments the same way: exit status 2,
+exactly one line on stderr that says what is wrong, no traceback, nothing started.
+
+Each case runs the real console script in a subprocess (about half a second each: argument errors are raised
+before any heavy import or process start).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from ballplate.cli import COMMANDS
+
+ROT = "1,0,0,0,1,0,0,0,1"
+PLAN = ["plan", "--start", "0,0", "--goal", "0.05,0", "--goal-rotation", ROT]
+SIM = ["sim", "--hold-tilt", "0.01,0", "--duration", "1"]
+
+
+def _files(d: Path) -> dict[str, Path]:
+    """Config files for the ``service`` cases, and a file / a non-empty directory where a directory or a new
+    file is expected."""
+    files = {
+        "unknown_key": {"no_such_key": 1},
+        "list": [1, 2],
+        "robot_period": {"period": -1.0},
+        "servo_rate": {"rate_hz": -5.0},
+        "highlevel_coast": {"coast_limit": 0.0},
+        "router_listen": {"listen": ["nope"]},
+        "robot_driver": {"driver": "mujoco"},
+        "servo_type": {"max_tilt": "ten degrees"},
+    }
+    out = {}
+    for name, data in files.items():
+        p = d / f"{name}.json"
+        p.write_text(json.dumps(data))
+        out[name] = p
+    out["not_json"] = d / "not_json.json"
+    out["not_json"].write_text("{ this is not json")
+    out["a_file"] = d / "a_file.txt"
+    out["a_file"].write_text("x\n")
+    out["nonempty"] = d / "nonempty"
+    out["nonempty"].mkdir()
+    (out["nonempty"] / "x").write_text("x\n")
+    return out
+
+
+# (argv with {placeholders} for _files, a word the error line must contain)
+CASES: list[tuple[list[str], str]] = [
+    # the command itself
+    ([], "required: COMMAND"),
+    (["nosuchcommand"], "invalid choice"),
+    # plan
+    ([*PLAN, "--bogus"], "unrecognized arguments"),
+    (["plan", "--start", "x,0", "--goal", "0.05,0", "--goal-rotation", ROT], "not a number"),
+    (["plan", "--start", "nan,0", "--goal", "0.05,0", "--goal-rotation", ROT], "finite"),
+    (["plan", "--start", "0.5,0", "--goal", "0.05,0", "--goal-rotation", ROT], "off the plate"),
+    (["plan", "--start", "0,0", "--goal", "0.05,0", "--goal-rotation", "1,0,0"], "9 comma-separated"),
+    (["plan", "--start", "0,0", "--goal", "0.05,0", "--goal-rotation", "2,0,0,0,1,0,0,0,1"], "not a rotation"),
+    (["plan", "--start", "0,0", "--goal", "0.05,0"], "required: --goal-rotation"),
+    ([*PLAN, "--mode", "fastest"], "invalid choice"),
+    # analyze
+    (["analyze"], "required: ANALYSIS"),
+    (["analyze", "nope"], "invalid choice"),
+    (["analyze", "controllability", "--bogus"], "unrecognized arguments"),
+    # sim
+    ([*SIM, "--out", "{d}/s1", "--bogus"], "unrecognized arguments"),
+    (["sim", "--hold-tilt", "0.01,0", "--duration", "abc", "--out", "{d}/s1"], "invalid float"),
+    (["sim", "--hold-tilt", "0.01,0", "--duration", "-1", "--out", "{d}/s1"], "--duration"),
+    (["sim", "--hold-tilt", "0.01,0", "--duration", "nan", "--out", "{d}/s1"], "--duration"),
+    (["sim", "--hold-tilt", "0.5,0", "--duration", "1", "--out", "{d}/s1"], "beyond 10 deg"),
+    (["sim", "--hold-tilt", "a", "--duration", "1", "--out", "{d}/s1"], "two numbers"),
+    ([*SIM, "--out", "{d}/s1", "--ball-start", "1,1"], "--ball-start"),
+    ([*SIM, "--out", "{d}/s1", "--seed", "-3"], "--seed"),
+    ([*SIM, "--out", "{a_file}"], "not a directory"),
+    ([*SIM, "--out", "{d}/s1", "--driver", "mujoco"], "invalid choice"),
+    (["sim", "--duration", "1", "--out", "{d}/s1"], "required: --hold-tilt"),
+    # run
+    (["run", "--bogus"], "unrecognized arguments"),
+    (["run", "--duration", "abc"], "invalid float"),
+    (["run", "--duration", "inf"], "positive"),
+    (["run", "--duration", "0"], "positive"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["run", "--seed", "1e3"], "invalid int"),
+    (["run", "--start", "9,9"], "off the plate"),
+    (["run", "--start", "abc"], "two numbers"),
+    (["run", "--goal-rotation", "1,0,0,0,1,0,0,0,-1"], "not a rotation"),
+    (["run", "--controller", "lqr"], "invalid choice"),
+    (["run", "--fault", "Bad Spec"], "KIND"),
+    (["run", "--fault", "nope@1"], "unknown kind"),
+    (["run", "--fault", "kill:servo"], "needs a time"),
+    (["run", "--fault", "kill:robot@1"], "not possible"),
+    (["run", "--fault", "kill:nobody@1"], "unknown target"),
+    (["run", "--fault", "stall@1+0"], "duration must be > 0"),
+    (["run", "--fault", "vision-blackout@4"], "needs a duration"),
+    (["run", "--fault", "vision-blackout@1e400+1"], "finite"),
+    (["run", "--fault", "restart:servo@3:foo=1"], "unknown parameter"),
+    (["run", "--fault", "kill:servo@3", "--fault", "restart:servo@4"], "already killed"),
+    (["run", "--out", "{a_file}"], "not an empty directory"),
+    (["run", "--out", "{nonempty}"], "not an empty directory"),
+    # up (always realtime, no --clock / --duration)
+    (["up", "--bogus"], "unrecognized arguments"),
+    (["up", "--clock", "lockstep"], "unrecognized arguments"),
+    (["up", "--seed", "x"], "invalid int"),
+    (["up", "--start", "1,1"], "off the plate"),
+    (["up", "--fault", "restart:robot@1"], "not possible"),
+    # demo
+    (["demo", "--bogus"], "unrecognized arguments"),
+    (["demo", "--driver", "mujoco"], "invalid choice"),
+    (["demo", "--out", "{a_file}"], "not an empty directory"),
+    # service
+    (["service"], "required"),
+    (["service", "nope", "--config", "{unknown_key}"], "unknown service"),
+    (["service", "servo", "--config", "{d}/missing.json"], "not found"),
+    (["service", "servo", "--config", "{not_json}"], "not a JSON file"),
+    (["service", "servo", "--config", "{list}"], "expected a JSON object"),
+    (["service", "high-level", "--config", "{list}"], "expected a JSON object"),
+    (["service", "router", "--config", "{list}"], "expected a JSON object"),
+    (["service", "robot", "--config", "{unknown_key}"], "unknown key"),
+    (["service", "servo", "--config", "{unknown_key}"], "unknown key"),
+    (["service", "high-level", "--config", "{unknown_key}"], "unknown key"),
+    (["service", "robot", "--config", "{robot_period}"], "period"),
+    (["service", "robot", "--config", "{robot_driver}"], "mujoco"),
+    (["service", "servo", "--config", "{servo_rate}"], "rate_hz"),
+    (["service", "servo", "--config", "{servo_type}"], "max_tilt"),
+    (["service", "high-level", "--config", "{highlevel_coast}"], "coast_limit"),
+    (["service", "router", "--config", "{router_listen}"], "listen"),
+    # keys
+    (["keys", "--bogus"], "unrecognized arguments"),
+    (["keys", "--namespace"], "expected one argument"),
+    (["keys", "--namespace", "a*b"], "not a key expression"),
+    (["keys", "--namespace", "lab/"], "not a key expression"),
+    # bench
+    (["bench", "--bogus"], "unrecognized arguments"),
+    (["bench", "--out", "{d}"], "is a directory"),
+    (["bench", "--out", "{d}/no/such/dir/x.json"], "does not exist"),
+    (["bench", "--runs", "{a_file}"], "not a directory"),
+    (["bench", "--runs", "{nonempty}"], "not empty"),
+]
+
+
+def test_every_command_has_cases():
+    covered = {argv[0] for argv, _ in CASES if argv and argv[0] in COMMANDS}
+    assert covered == set(COMMANDS)
+
+
+def _exe() -> list[str]:
+    exe = shutil.which("ballplate")
+    return [exe] if exe else [sys.executable, "-m", "ballplate.cli"]
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> dict[int, dict]:
+    """Every case run once, three at a time (each ~0.5 s of CPU, mostly imports), each in its own empty
+    working directory; the shared fixture directory is listed before and after all of them."""
+    d = tmp_path_factory.mktemp("cli")
+    files = {k: str(v) for k, v in _files(d).items()}
+    files["d"] = str(d)
+    before = sorted(p.name for p in d.iterdir())
+
+    def one(i: int) -> dict:
+        argv = [a.format(**files) for a in CASES[i][0]]
+        cwd = tmp_path_factory.mktemp(f"cwd{i}")
+        res = subprocess.run([*_exe(), *argv], capture_output=True, text=True, timeout=300, cwd=cwd,
+                             stdin=subprocess.DEVNULL)
+        return {"argv": argv, "code": res.returncode, "stdout": res.stdout, "stderr": res.stderr,
+                "left": [p.name for p in cwd.iterdir()]}
+
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        out = dict(zip(range(len(CASES)), pool.map(one, range(len(CASES)))))
+    out[-1] = {"before": before, "after": sorted(p.name for p in d.iterdir())}
+    return out
+
+
+@pytest.mark.parametrize("i", range(len(CASES)), ids=[" ".join(a)[:70] or "(none)" for a, _ in CASES])
+def test_bad_arguments_exit_2_with_one_line(i, results):
+    r, word = results[i], CASES[i][1]
+    err = r["stderr"]
+    assert r["code"] == 2, f"{r['argv']}: exit {r['code']}\nstdout: {r['stdout']}\nstderr: {err}"
+    lines = err.strip("\n").splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err and "error" in lines[0], err
+    assert word in lines[0], lines[0]
+    assert r["stdout"] == "", r["stdout"]
+    assert r["left"] == []          # nothing was started or written: no run directory in the working directory
+
+
+def test_nothing_was_written_next_to_the_fixtures(results):
+    assert results[-1]["after"] == results[-1]["before"]
