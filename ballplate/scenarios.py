@@ -13,6 +13,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ballplate_common.control import (PAPER_PID_GAINS, REGULATION_GAINS, TRACKING_GAINS, IPBCGains,
+                                     PIDGains)
 from ballplate_common.params import DEFAULT_PARAMS
 
 Controller = Literal["ipbc", "pid"]
@@ -41,25 +43,6 @@ class ScenarioError(ValueError):
     """An invalid scenario value (the CLI turns it into a one-line user error)."""
 
 
-@dataclass(frozen=True)
-class IPBCGains:
-    """Gains of the integral passivity-based controller, eq. (12)-(15)."""
-
-    kp: float
-    kd: float
-    ki: float
-    kdi: float
-
-
-@dataclass(frozen=True)
-class PIDGains:
-    """Gains k_p', k_d', k_i' of the classical PID of Sec. VI-A."""
-
-    kp: float
-    kd: float
-    ki: float
-
-
 def columns(*cols: tuple[float, float, float]) -> tuple[float, ...]:
     """Row-major 9-tuple of the matrix whose columns are ``cols`` (the paper writes R_d by columns)."""
     return tuple(float(v) for v in np.column_stack(cols).ravel())
@@ -68,9 +51,9 @@ def columns(*cols: tuple[float, float, float]) -> tuple[float, ...]:
 E1, E3 = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
 NEG_E1, NEG_E2, NEG_E3 = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
 
-TEST_GAINS = IPBCGains(kp=1.9, kd=0.6, ki=0.6, kdi=0.1)          # Sec. VI-B, both tests
-REGULATION_IPBC = IPBCGains(kp=1.1, kd=0.6, ki=1.2, kdi=0.2)      # Sec. VI-A
-REGULATION_PID = PIDGains(kp=5.4, kd=1.8, ki=1.7)                 # Sec. VI-A
+TEST_GAINS = TRACKING_GAINS          # Sec. VI-B, both tests
+REGULATION_IPBC = REGULATION_GAINS    # Sec. VI-A
+REGULATION_PID = PAPER_PID_GAINS      # Sec. VI-A
 
 
 @dataclass(frozen=True)
