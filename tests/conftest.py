@@ -5,6 +5,12 @@ import os
 import socket
 
 import pytest
+from hypothesis import settings
+
+# Property tests explore a fixed, reproducible sequence of examples: a CI run never fails on a case no one
+# can replay. (Explore more locally with --hypothesis-seed=random or a larger max_examples.)
+settings.register_profile("ballplate", derandomize=True, database=None, deadline=None)
+settings.load_profile("ballplate")
 
 
 def free_port() -> int:

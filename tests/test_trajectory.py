@@ -20,7 +20,8 @@ def distance_to_polyline(q: np.ndarray, W: np.ndarray) -> float:
     best = math.inf
     for a, b in zip(W[:-1], W[1:]):
         d = b - a
-        t = 0.0 if not d.any() else float(np.clip((q - a) @ d / (d @ d), 0.0, 1.0))
+        dd = float(d @ d)   # may underflow to 0 for a segment of ~1e-200 m
+        t = 0.0 if dd == 0.0 else float(np.clip((q - a) @ d / dd, 0.0, 1.0))
         best = min(best, float(np.linalg.norm(q - (a + t * d))))
     return best
 
