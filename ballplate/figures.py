@@ -158,21 +158,8 @@ def read_estimates(run_dir: Path) -> dict[str, np.ndarray] | None:
         est = report.read_csv(run_dir / "estimates.csv", ("t", "x", "y"))
     except (FileNotFoundError, ValueError):
         return None
-    est["t"] = bus_to_sim_time(run_dir, est["t"])
+    est["t"] = report.bus_to_sim_time(run_dir, est["t"])
     return est
-
-
-def bus_to_sim_time(run_dir: Path, stamps: np.ndarray) -> np.ndarray:
-    """Bus stamps -> simulated time (``t`` of ground_truth.csv). Lockstep: the same. Realtime: the robot's
-    clock.json holds (simulated time, bus stamp) anchors; between two, both clocks advance together."""
-    try:
-        anchors = np.asarray(report.load_json(run_dir / "clock.json")["anchors"], float).reshape(-1, 2)
-    except (FileNotFoundError, ValueError, KeyError):
-        return stamps
-    if not len(anchors):
-        return stamps
-    i = np.clip(np.searchsorted(anchors[:, 1], stamps, side="right") - 1, 0, len(anchors) - 1)
-    return anchors[i, 0] + (stamps - anchors[i, 1])
 
 
 def reference_from_estimates(est: dict[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:

@@ -169,6 +169,36 @@ def load_plan_polylines(plan: dict[str, Any]) -> tuple[np.ndarray, list[np.ndarr
     return pts, corrections
 
 
+def bus_to_sim_time(run_dir: Path, stamps: np.ndarray) -> np.ndarray:
+    """Bus stamps -> simulated time (``t`` of ground_truth.csv). Lockstep: the same. Realtime: the robot's
+    clock.json holds (simulated time, bus stamp) anchors; between two, both clocks advance together."""
+    try:
+        anchors = np.asarray(load_json(run_dir / "clock.json")["anchors"], float).reshape(-1, 2)
+    except (FileNotFoundError, ValueError, KeyError):
+        return stamps
+    if not len(anchors):
+        return stamps
+    i = np.clip(np.searchsorted(anchors[:, 1], stamps, side="right") - 1, 0, len(anchors) - 1)
+    return anchors[i, 0] + (stamps - anchors[i, 1])
+
+
+def vision_error(run_dir: Path, gt: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The vision's raw plate-frame positions (estimates.csv ``meas_x, meas_y``) against the ground truth
+    at the same time: RMS and maximum error over the frames that had a measurement, within the run."""
+    try:
+        est = read_csv(run_dir / "estimates.csv", ("t", "meas_x", "meas_y"))
+    except (FileNotFoundError, ValueError):
+        return {}
+    t = bus_to_sim_time(run_dir, est["t"])
+    ok = np.isfinite(est["meas_x"]) & np.isfinite(est["meas_y"]) & (t >= gt["t"][0]) & (t <= gt["t"][-1])
+    if not ok.any():
+        return {"vision_frames": 0}
+    err = np.hypot(est["meas_x"][ok] - np.interp(t[ok], gt["t"], gt["x"]),
+                   est["meas_y"][ok] - np.interp(t[ok], gt["t"], gt["y"]))
+    return {"vision_frames": int(ok.sum()), "vision_rms_error": float(np.sqrt(np.mean(err**2))),
+            "vision_max_error": float(err.max())}
+
+
 def load_json(path: str | Path) -> dict[str, Any]:
     return json.loads(Path(path).read_text())
 
@@ -218,6 +248,7 @@ def compute_metrics(run_dir: str | Path, config: dict[str, Any], end_time: float
         out["max_path_deviation"] = max_path_deviation(xy, [main, *corrections])
     elif config.get("goal_rotation") is not None:
         out["notes"].append("no plan.json: path deviation not computed")
+    out.update(vision_error(run_dir, gt))
     if config.get("goal_rotation") is None:
         out["overshoot"] = overshoot(xy, goal)
         out["steady_state_error"] = steady_state_error(gt["t"], xy, goal)

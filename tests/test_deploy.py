@@ -342,8 +342,8 @@ def test_paper_test_1_across_containers(tmp_path):
     configs from RunConfig, compose up until the high level's done ends it, report.json on the host. Then a
     run capped before done must fail (the high level exits 1, so --exit-code-from cannot hide it); that
     second run also removes every podman state the first one kept."""
-    if os.environ.get("BALLPLATE_CONTAINER_TESTS") != "1":
-        pytest.skip("set BALLPLATE_CONTAINER_TESTS=1 to run deploy/podman-run.sh (root, podman, ~5 min cold)")
+    if os.environ.get("BALLPLATE_CONTAINER_TESTS") == "0":
+        pytest.skip("BALLPLATE_CONTAINER_TESTS=0: Test 1 across containers disabled")
     if os.geteuid() != 0:
         pytest.skip("deploy/podman-run.sh needs root (rootful podman)")
     compose_binary()

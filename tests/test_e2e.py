@@ -131,6 +131,19 @@ def png_size(path: Path) -> tuple[int, int]:
 RECONFIGURATIONS = ["t1-pybullet", "t2-pybullet", "t1-kinematic"]
 
 
+def test_full_loop_vision_error_during_test_1(runs):
+    """Issue #4's figure on the full loop: the vision's raw plate-frame positions against the ground truth
+    during Test 1 (pybullet, rendered images), and no Hough re-initialization while tracking steadily."""
+    run = runs["t1-pybullet"]
+    m = run.metrics
+    print(f"\nvision on the full loop: {1e3 * m['vision_rms_error']:.3f} mm RMS, "
+          f"{1e3 * m['vision_max_error']:.3f} mm max over {m['vision_frames']} frames")
+    assert m["vision_frames"] >= 40 * (m["sim_time"][1] - m["sim_time"][0])     # ~50 Hz of measurements
+    assert m["vision_rms_error"] <= 0.003
+    stats = json.loads((run.dir / "stats" / "high-level.json").read_text())
+    assert stats["vision"]["reinitializations"] == 0
+
+
 @pytest.mark.parametrize("name", RECONFIGURATIONS)
 def test_reconfiguration_meets_the_targets(runs, name):
     run = runs[name]

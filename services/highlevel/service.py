@@ -904,8 +904,11 @@ def run(config: HighLevelConfig) -> int:
         if config.stats_file:
             from ballplate.faults import write_stats
 
+            vis = c.estimator.vision if c.estimator is not None else None
+            vision = ({k: int(getattr(vis, k)) for k in ("detections", "reinitializations", "lost_frames")}
+                      if vis is not None else None)
             write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.guard.rejected,
-                        phase=c.phase, resumed_from=c.resumed_from)
+                        phase=c.phase, resumed_from=c.resumed_from, vision=vision)
     finally:
         if service is not None:
             service.core.save_checkpoint(service.core.last_stamp or 0.0)
