@@ -425,7 +425,8 @@ class Monitor:
 # ------------------------------------------------------------------------------------------- progress
 class Progress:
     """One updating line on a TTY (cut to the terminal's width); on a pipe, a plain line when the phase changes
-    (at most one per ``min_gap`` s, so a flapping phase does not flood a log) and every ``interval`` s."""
+    and every ``interval`` s. A phase seen for the first time is always shown; a return to an earlier phase at
+    most once per ``min_gap`` s, so a flapping phase does not flood a log."""
 
     def __init__(self, stream: TextIO, tty: bool | None = None, interval: float = 5.0, min_gap: float = 1.0):
         self.stream = stream
@@ -434,6 +435,7 @@ class Progress:
         self._last_key: str | None = None
         self._last_time = -1e9
         self._open_line = False
+        self._seen: set[str] = set()
 
     def show(self, text: str, key: str) -> None:
         now = time.monotonic()
@@ -443,10 +445,12 @@ class Progress:
                 self.stream.write("\r\x1b[K" + text[:width])
                 self.stream.flush()
                 self._open_line, self._last_time, self._last_key = True, now, key
-        elif (key != self._last_key and now - self._last_time >= self.min_gap) or now - self._last_time >= self.interval:
+        elif (key != self._last_key and (key not in self._seen or now - self._last_time >= self.min_gap)
+              or now - self._last_time >= self.interval):
             self.stream.write(text + "\n")
             self.stream.flush()
             self._last_time, self._last_key = now, key
+        self._seen.add(key)
 
     def finish(self) -> None:
         if self._open_line:
