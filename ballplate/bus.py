@@ -8,6 +8,7 @@ never reach service code.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -17,7 +18,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import zenoh
 
@@ -266,6 +267,19 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+@contextlib.contextmanager
+def service_node(name: str, bus: BusConfig, logger: logging.Logger) -> Iterator[tuple[Node, threading.Event]]:
+    """What every service process does around its main loop: logging, SIGINT/SIGTERM -> the returned stop
+    event, an open node; the session is closed however the body ends."""
+    setup_logging(name)
+    stop = stop_on_signals()
+    node = Node(name, bus, logger).open()
+    try:
+        yield node, stop
+    finally:
+        node.close()
 
 
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:

@@ -35,7 +35,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ballplate.bus import Event, Node, setup_logging, stop_on_signals
+from ballplate.bus import Event, Node, service_node
 from ballplate.lockstep import LockstepParticipant
 from ballplate_common import keys
 from ballplate_common import messages as msgs
@@ -881,39 +881,33 @@ class HighLevelService:
 
 
 def run(config: HighLevelConfig) -> int:
-    setup_logging(config.name)
-    stop = stop_on_signals()
-    node = Node(config.name, config.bus_config(), log)
-    node.open()
-    service = None
-    try:
+    with service_node(config.name, config.bus_config(), log) as (node, stop):
         service = HighLevelService(config, node)
-        log.info("high level up (%s, %s%s, run dir %s)", config.clock, config.controller,
-                 ", regulation" if config.is_regulation else f", {config.planner} planner",
-                 config.run_dir or "-")
-        service.run(stop)
-        service.lifecycle("finalized", service.core.phase)
-        if service.timing is not None:
-            Path(config.timing_log).write_text(json.dumps({"clock": config.clock, "frames": service.timing}))
-        c = service.core
-        ft = np.asarray(service.frame_times) * 1e3
-        timing = (f", work per stereo pair {np.median(ft):.1f} ms median, {np.percentile(ft, 99):.1f} ms p99, "
-                  f"{ft.max():.1f} ms max") if ft.size else ""
-        log.info("high level stopping in phase %s: %d frames, %d rejected (own %d), %d corrections%s", c.phase,
-                 c.frames, c.rejected_total, c.rejected, c.corrections, timing)
-        if config.stats_file:
-            from ballplate.faults import write_stats
+        try:
+            log.info("high level up (%s, %s%s, run dir %s)", config.clock, config.controller,
+                     ", regulation" if config.is_regulation else f", {config.planner} planner",
+                     config.run_dir or "-")
+            service.run(stop)
+            service.lifecycle("finalized", service.core.phase)
+            if service.timing is not None:
+                Path(config.timing_log).write_text(json.dumps({"clock": config.clock, "frames": service.timing}))
+            c = service.core
+            ft = np.asarray(service.frame_times) * 1e3
+            timing = (f", work per stereo pair {np.median(ft):.1f} ms median, {np.percentile(ft, 99):.1f} ms p99, "
+                      f"{ft.max():.1f} ms max") if ft.size else ""
+            log.info("high level stopping in phase %s: %d frames, %d rejected (own %d), %d corrections%s", c.phase,
+                     c.frames, c.rejected_total, c.rejected, c.corrections, timing)
+            if config.stats_file:
+                from ballplate.faults import write_stats
 
-            vis = c.estimator.vision if c.estimator is not None else None
-            vision = ({k: int(getattr(vis, k)) for k in ("detections", "reinitializations", "lost_frames")}
-                      if vis is not None else None)
-            write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.guard.rejected,
-                        phase=c.phase, resumed_from=c.resumed_from, vision=vision)
-    finally:
-        if service is not None:
+                vis = c.estimator.vision if c.estimator is not None else None
+                vision = ({k: int(getattr(vis, k)) for k in ("detections", "reinitializations", "lost_frames")}
+                          if vis is not None else None)
+                write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.guard.rejected,
+                            phase=c.phase, resumed_from=c.resumed_from, vision=vision)
+        finally:   # the checkpoint is written whatever ended the run, before the session closes
             service.core.save_checkpoint(service.core.last_stamp or 0.0)
             service.core.close()
-        node.close()
     if config.exit_when_done and service.core.phase != "done":   # the run's verdict is our exit status
         why = "max_duration reached" if service.finished() == "max_duration" else "stopped by a signal"
         log.error("maneuver not finished (%s, phase %s): exit 1", why, service.core.phase)

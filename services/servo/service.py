@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ballplate.bus import Node, setup_logging, stop_on_signals
+from ballplate.bus import Node, service_node
 from ballplate.lockstep import LockstepParticipant
 from ballplate_common import keys
 from ballplate_common import messages as msgs
@@ -402,12 +402,7 @@ class ServoService:
 
 def run(config: ServoConfig) -> int:
     """Run the servo until SIGINT/SIGTERM; always closes the session."""
-    setup_logging(config.name)
-    stop = stop_on_signals()
-    node = Node(config.name, config.bus_config(), log)
-    node.open()
-    service = None
-    try:
+    with service_node(config.name, config.bus_config(), log) as (node, stop):
         service = ServoService(config, node)
         log.info("servo up (%s, %.0f Hz, watchdog %.0f ms, max tilt %.1f deg)", config.clock, config.rate_hz,
                  config.watchdog_timeout * 1e3, math.degrees(config.max_tilt))
@@ -430,8 +425,6 @@ def run(config: ServoConfig) -> int:
 
             write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.ticks_guard.rejected,
                         clamped=c.clamped, watchdog_trips=c.trip_times, stalls=service.stalls)
-    finally:
-        node.close()
     return 0
 
 
