@@ -69,8 +69,8 @@ def run(realism: Realism, *, seed: int = 0, driver: str = "pybullet", views: int
         max_rms: float = 1.0, progress: Callable[[str], None] | None = None) -> CalibrationRun:
     """Drive a simulated robot through ``views`` poses and calibrate; CalibrationError when it fails."""
     from hil_sim.calibration_target import BoardRenderer
-    from hil_sim.driver import SimulatedDriver
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.simulated import SimulatedDriver
 
     cfg = RobotProcessConfig(driver=driver, seed=seed, realism=realism.values, publish_images=False)
     d = cfg.make_driver()

@@ -10,6 +10,8 @@ import importlib
 import re
 import sys
 
+from ballplate_runtime.logs import LOG_LEVELS   # (no Zenoh behind it: the CLI starts fast)
+
 # each is ballplate/commands/<name>.py with register(sub); tests/test_cli_errors.py has misuse cases for every one
 COMMANDS = ("plan", "analyze", "sim", "run", "up", "demo", "service", "keys", "bench", "realism", "schema", "calibrate",
             "deploy", "status", "campaign", "view", "replay", "secure")
@@ -47,7 +49,6 @@ EXTRAS = {"pybullet": "sim", "pybullet_data": "sim", "rerun": "viz", "matplotlib
           "ray": "campaign"}
 """Top-level module -> the extra of pyproject.toml that installs it."""
 
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")   # = ballplate_runtime.bus.LOG_LEVELS (no zenoh here)
 
 
 def package_version() -> str:
@@ -77,7 +78,7 @@ def _add_log_level(p: argparse.ArgumentParser, top: bool) -> None:
 
 def apply_log_level(level: str | None) -> str:
     """--log-level, else $BALLPLATE_LOG, else INFO; exported as $BALLPLATE_LOG, which every service (in this
-    process or started by the launcher) reads in ``ballplate_runtime.bus.setup_logging``."""
+    process or started by the launcher) reads in ``ballplate_runtime.logs.setup_logging``."""
     import logging
     import os
 

@@ -30,10 +30,15 @@ from typing import Any, TextIO
 
 
 
-from . import faults, figures, report, security
+from . import figures, report, security
+from ballplate_common.config import ConfigError
 from ballplate_runtime import diskio
-from ballplate_runtime.bus import Node, log_formatter, log_level
+from ballplate_runtime.bus import Node
+from ballplate_runtime.logs import log_formatter, log_level
+from ballplate_runtime.stats import node_subscriptions
+from .lab import faults
 from .monitor import Monitor
+from .processes import build_config
 from .progress import Progress, status_line
 from .recorder import Recorder
 from .bus_record import BusRecorder
@@ -133,7 +138,13 @@ class Launcher:
             configs[name] = {**configs[name], **extra}   # stats files; sim-only fault schedules (robot)
         for name, extra in self._overrides.items():
             configs[name] = {**configs[name], **extra}
-        return [ChildSpec(name, conf) for name, conf in configs.items()]
+        specs = []
+        for name, conf in configs.items():
+            try:   # typed here, before anything starts: a key the launcher got wrong fails now, naming the process
+                specs.append(ChildSpec(name, build_config(name, conf)))
+            except ConfigError as exc:
+                raise LaunchError(name, f"invalid config ({exc})") from None
+        return specs
 
     def run(self) -> RunResult:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -209,7 +220,7 @@ class Launcher:
                     recorder.close()
                 counters = mon.counters()
                 if node is not None:
-                    counters.setdefault("launcher", {})["subscriptions"] = faults.node_subscriptions(node)
+                    counters.setdefault("launcher", {})["subscriptions"] = node_subscriptions(node)
                     node.close()
                 stack.close_router()
         if self.forever and status == "interrupted":
@@ -336,7 +347,7 @@ class Launcher:
             full = self._disk_full(mon)
             if full is not None:
                 return full
-            dead = [c for c in stack.exited() if injector is None or not injector.expected_dead(c)]
+            dead = [c for c in stack.exited() if not c.exit_expected]
             if dead:
                 raise stack.failure(dead[0], "during the run")
             self._check_lifecycle(mon, stack)
@@ -347,7 +358,7 @@ class Launcher:
                 if self.cfg.end_on_done and mon.done_at is not None:
                     return "done", f"high level done at t={mon.done_at - (mon.first_stamp or 0):.2f} s", mon.done_at
                 end = injector.end_rule(mon) if injector is not None else None
-                if end is not None:           # a fault run over by the rules of ballplate.faults
+                if end is not None:           # a fault run over by the rules of ballplate.lab.faults
                     return end
                 stopped = mon.hl_stopped
                 if stopped is not None and self.cfg.clock == "lockstep" and (injector is None or not injector.active):

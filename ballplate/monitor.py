@@ -100,7 +100,7 @@ class Monitor:
                 if self.status is None or self.status.phase != m.phase:
                     self._event("phase", m.phase + (f": {m.detail}" if m.detail else ""))
                 self.status = m
-                t_status = self._sim_time(m.stamp)
+                t_status = self.sim_time(m.stamp)
                 self.status_history.append((t_status, m))
                 self._phase_first_seen.setdefault(m.phase, t_status)
                 if m.phase == "stopped" and self.hl_stopped is None:
@@ -119,7 +119,7 @@ class Monitor:
                     self._event("lifecycle", f"{m.node} {m.state}" + (f": {m.detail}" if m.detail else ""))
                 self.lifecycle[m.node] = m
 
-    def _sim_time(self, stamp: float) -> float:
+    def sim_time(self, stamp: float) -> float:
         """A bus stamp as simulated time (identity in lockstep; realtime: through the latest ground truth)."""
         if self._gt_clock is None:
             return stamp
@@ -161,7 +161,7 @@ class Monitor:
                 return None, None
             gt = self.truth[-1][1]
             if stamp is not None:
-                t = self._sim_time(stamp)
+                t = self.sim_time(stamp)
                 for ts, m in reversed(self.truth):
                     gt = m
                     if ts <= t + 1e-9:

@@ -66,15 +66,17 @@ def _refuse_plain_beside_mtls(cfg: RouterConfig) -> None:
                           f"endpoint {plain[0]} (use tls/...)")
 
 
-def main(config: str | Path | dict[str, Any] | RouterConfig) -> int:
-    """Open the router, serve until SIGINT/SIGTERM, close it. ``config``: a JSON file, a dict or a RouterConfig."""
+Config = RouterConfig   # the entry shape of every process (ballplate service): Config.from_dict, then run
+
+
+def main(config_path: str | Path) -> int:
+    """``ballplate service router --config FILE`` without the CLI: load the JSON config, run."""
+    return run(Config.load(config_path))
+
+
+def run(cfg: RouterConfig) -> int:
+    """Open the router, serve until SIGINT/SIGTERM, close it."""
     setup_logging("router")
-    if isinstance(config, RouterConfig):
-        cfg = config
-    elif isinstance(config, dict):
-        cfg = RouterConfig.from_dict(config)
-    else:
-        cfg = RouterConfig.load(config)
     _refuse_plain_beside_mtls(cfg)
     stop = stop_on_signals()
     session = open_router(cfg.listen, cfg.zenoh_config, lease=cfg.lease)

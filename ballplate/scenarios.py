@@ -15,20 +15,21 @@ import numpy as np
 
 from ballplate_common.control import (PAPER_PID_GAINS, REGULATION_GAINS, TRACKING_GAINS, IPBCGains,
                                      PIDGains)
-from ballplate_common.config import ConfigError
+from ballplate_common.config import CLOCK_KINDS, ClockKind, ConfigError
 from ballplate_common.params import DEFAULT_PARAMS
 from ballplate_common.realism import Realism, RealismError
+from ballplate_common.rotations import rotation_from_row_major
 
 Controller = Literal["ipbc", "pid"]
 Planner = Literal["paper", "shortest"]
 Driver = Literal["pybullet", "kinematic"]
-Clock = Literal["lockstep", "realtime"]
+Clock = ClockKind
 
 CONTROLLERS: tuple[str, ...] = ("ipbc", "pid")
 PLANNERS: tuple[str, ...] = ("paper", "shortest")
 DRIVERS: tuple[str, ...] = ("pybullet", "kinematic")
 BALLS: tuple[str, ...] = ("plain", "marked")   # plain: the paper's (orientation integrated only); marked: also seen
-CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+CLOCKS: tuple[str, ...] = CLOCK_KINDS
 SERVICES: tuple[str, ...] = ("robot", "servo", "high-level")
 
 IDENTITY: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -159,13 +160,13 @@ def check_driver(driver: str) -> str:
         return driver
     import inspect
 
-    from hil_sim import robot_process
+    from hil_sim import driver_loader
 
-    if driver not in robot_process.DRIVERS and ":" not in driver:
+    if driver not in driver_loader.DRIVERS and ":" not in driver:
         raise ScenarioError(f"unknown driver {driver!r} (choose from {', '.join(DRIVERS)} or give a "
                             f"module:Class path to a RobotDriver)")
     try:
-        cls = robot_process.driver_class(driver)
+        cls = driver_loader.driver_class(driver)
     except ConfigError as exc:
         raise ScenarioError(str(exc)) from None
     except Exception as exc:   # the user's module failed while importing: theirs to fix, in one line
@@ -191,20 +192,15 @@ def parse_rotation(text: str) -> tuple[float, ...]:
         vals = tuple(float(p) for p in parts)
     except ValueError:
         raise ScenarioError(f"--goal-rotation must be nine numbers (got {text!r})") from None
-    if len(vals) != 9:
-        raise ScenarioError(f"--goal-rotation must be nine numbers, row-major (got {len(vals)})")
     check_rotation(vals)
     return vals
 
 
 def check_rotation(vals: tuple[float, ...], tol: float = 1e-6) -> None:
-    R = np.asarray(vals, float).reshape(3, 3)
-    if not np.all(np.isfinite(R)):
-        raise ScenarioError("--goal-rotation has non-finite entries")
-    orth = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    det = float(np.linalg.det(R))
-    if orth > tol or abs(det - 1.0) > tol:
-        raise ScenarioError(f"--goal-rotation is not a rotation (|R^T R - I| = {orth:.2g}, det = {det:.6g})")
+    try:
+        rotation_from_row_major(vals, "--goal-rotation", tol)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 FAULT_RE = re.compile(r"^(?P<kind>[a-z][a-z0-9_-]*)(?::(?P<target>[a-z][a-z0-9_-]*))?"
@@ -216,7 +212,7 @@ class FaultSpec:
     """``KIND[:TARGET][@T[+D]][:key=value[,key=value...]]``, e.g. ``kill:high-level@5``, ``vision-blackout@4+0.5``
     or ``drop-images@2:rate=0.1``. ``TARGET`` is a process of the stack (``SERVICES``), ``T`` the simulated time
     of the injection, ``D`` how long it lasts (s). Stored with the run (and in the report); which kinds exist and
-    how they are injected is :mod:`ballplate.faults`."""
+    how they are injected is :mod:`ballplate.lab.faults`."""
 
     kind: str
     at: float | None = None

@@ -20,6 +20,7 @@ import zenoh
 
 
 from . import security
+from ballplate_common.config import config_to_dict
 from ballplate_runtime.bus import BusConfig, open_router
 
 log = logging.getLogger("ballplate.launcher")
@@ -99,14 +100,20 @@ def log_tail(path: Path, lines: int = 15, max_bytes: int = 16384) -> str:
 # ------------------------------------------------------------------------------------------- processes
 @dataclass
 class ChildSpec:
-    """One process of the stack. ``node``: the bus node name whose ``alive/<node>`` token says it is up.
-    ``argv``: the command (default ``python -m ballplate.cli service NAME --config FILE``)."""
+    """One process of the stack. ``config``: its typed config (the process's ``Config``: what the launcher
+    builds, :mod:`ballplate.processes`) or a plain JSON object (a test's stand-in process). ``node``: the bus
+    node name whose ``alive/<node>`` token says it is up. ``argv``: the command (default
+    ``python -m ballplate.cli service NAME --config FILE``)."""
 
     name: str
-    config: dict[str, Any]
+    config: Any
     node: str | None = None
     argv: list[str] | None = None
     prefix: list[str] | None = None   # put before the command, e.g. to run it in a network namespace (netns_run)
+
+    def config_json(self) -> dict[str, Any]:
+        """The JSON object the process reads (every field of a typed config)."""
+        return self.config if isinstance(self.config, dict) else config_to_dict(self.config)
 
 
 class ChildProcess:
@@ -119,9 +126,10 @@ class ChildProcess:
         self.popen: subprocess.Popen[bytes] | None = None
         self.started_at: float | None = None
         self.stop_signal: str | None = None    # what the launcher sent to end it
+        self.exit_expected = False             # its exit is planned (a fault kills it): not a failure of the run
 
     def start(self) -> None:
-        self.config_path.write_text(json.dumps(self.spec.config, indent=2) + "\n")
+        self.config_path.write_text(json.dumps(self.spec.config_json(), indent=2) + "\n")
         argv = self.spec.argv or [sys.executable, "-m", "ballplate.cli", "service", self.name,
                                   "--config", str(self.config_path)]
         if argv[0] == sys.executable:   # python children: exec through the parent-death wrapper
@@ -279,6 +287,19 @@ class Stack:
     def exited(self) -> list[ChildProcess]:
         return [c for c in self.children.values() if c.popen is not None and c.returncode is not None]
 
+    def expect_exit(self, name: str) -> None:
+        """Child ``name`` is about to be ended on purpose (a fault): its exit is not a failure of the run."""
+        self.children[name].exit_expected = True
+
+    def restart(self, name: str) -> ChildProcess:
+        """Child ``name`` started again from its spec, as a new process in the old one's place (a restart
+        fault, after the old one was killed)."""
+        old = self.children[name]
+        new = ChildProcess(old.spec, self.run_dir, self.child_env(old.spec))
+        self.children[name] = new
+        new.start()
+        return new
+
     def failure(self, child: ChildProcess, during: str) -> LaunchError:
         rc = child.returncode
         how = f"killed by {signal.Signals(-rc).name}" if rc is not None and rc < 0 else f"exit status {rc}"
@@ -316,7 +337,7 @@ class Stack:
             if not child.running:
                 continue
             child.send(signal.SIGTERM)
-            try:   # a SIGSTOPped process (a stalled router, see ballplate.faults) handles its SIGTERM once continued
+            try:   # a SIGSTOPped process (a stalled router: ballplate.lab.faults) handles its SIGTERM once continued
                 assert child.popen is not None
                 child.popen.send_signal(signal.SIGCONT)
             except (ProcessLookupError, AssertionError):

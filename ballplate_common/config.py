@@ -19,6 +19,11 @@ import msgspec
 
 C = TypeVar("C")
 
+# Shared facts of every process's config, defined once.
+# lockstep: the robot process's clock drives every participant (deterministic); realtime: wall time paces it
+ClockKind = typing.Literal["lockstep", "realtime"]
+CLOCK_KINDS: tuple[str, ...] = typing.get_args(ClockKind)
+
 
 class ConfigError(ValueError):
     """A config (file, section or value) that does not describe a valid configuration: one line, names the field."""
@@ -57,6 +62,12 @@ def config_from_dict(cls: type[C], data: dict[str, Any] | None, where: str = "")
 _KINDS = {"object": "an object", "array": "a list", "float": "a number", "int": "an integer",
           "bool": "true or false", "str": "a string", "null": "null"}
 _EXPECTED = re.compile(r"Expected `([^`]+)`, got `([^`]+)`")
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The JSON object of a config dataclass, every field included: what :func:`config_from_dict` builds the
+    same config from again (the launcher writes each child's effective config this way)."""
+    return msgspec.to_builtins(dataclasses.asdict(config))   # (msgspec alone would leave out the defaults)
 
 
 def _message(cls: Any, text: str, where: str) -> str:

@@ -38,6 +38,22 @@ def is_rotation(R: ArrayLike, tol: float = 1e-6) -> bool:
     return abs(float(np.linalg.det(M)) - 1.0) <= tol
 
 
+def rotation_from_row_major(vals: ArrayLike, what: str, tol: float = 1e-6) -> np.ndarray:
+    """Nine numbers, row-major, as a rotation matrix, or ValueError saying in one line what is wrong with
+    ``what`` (its name as the user wrote it): the one check of every rotation a user or a config gives."""
+    flat = np.asarray(vals, dtype=float).ravel()
+    if flat.size != 9:
+        raise ValueError(f"{what} must be nine numbers, row-major (got {flat.size})")
+    R = flat.reshape(3, 3)
+    if not np.all(np.isfinite(R)):
+        raise ValueError(f"{what} has non-finite entries")
+    orth = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if orth > tol or abs(det - 1.0) > tol:
+        raise ValueError(f"{what} is not a rotation (|R^T R - I| = {orth:.2g}, det = {det:.6g})")
+    return R
+
+
 def nearest_rotation(R: ArrayLike) -> np.ndarray:
     """The rotation closest to ``R`` in the Frobenius norm (SVD projection): cleans up rounded input."""
     U, _, Vt = np.linalg.svd(as_matrix3(R))

@@ -4,7 +4,8 @@ Every process of the stack (robot driver, servo, high-level, launcher's recorder
 Subscribers decode and validate in Zenoh's receive thread; valid messages go into the node's single
 event queue in arrival order (so the service's main loop is single-threaded and sees messages in the
 order the transport delivered them); invalid ones are counted per key and logged (rate-limited), and
-never reach service code.
+never reach service code. What does not depend on Zenoh (the queue, the decoding and counting, the router
+state) is :class:`NodeBase`, shared with the in-memory bus of the unit tests (``memory_bus.MemoryNode``).
 """
 from __future__ import annotations
 
@@ -19,13 +20,14 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol
 
 import zenoh
 
 from ballplate_common import keys
 from ballplate_common import messages as msgs
 from ballplate_common.config import ConfigError  # noqa: F401  (a bad bus section; re-exported)
+from ballplate_runtime import logs
 
 log = logging.getLogger("ballplate_runtime.bus")
 
@@ -189,8 +191,14 @@ def _in_order(callback: Callable[[Any], None]) -> "zenoh.handlers.Callback":
     return zenoh.handlers.Callback(callback, indirect=False)
 
 
+class RawPublisher(Protocol):
+    """What a :class:`TypedPublisher` writes to: a Zenoh publisher, or the memory bus's."""
+
+    def put(self, payload: bytes) -> None: ...
+
+
 class TypedPublisher:
-    def __init__(self, pub: zenoh.Publisher, spec: keys.KeySpec):
+    def __init__(self, pub: RawPublisher, spec: keys.KeySpec):
         self._pub, self.spec = pub, spec
 
     def put(self, msg: msgs.Message) -> None:
@@ -198,26 +206,100 @@ class TypedPublisher:
         self._pub.put(msgs.encode(msg))
 
 
-class Node:
-    """One process's presence on the bus."""
+class NodeBase:
+    """What a node is whatever carries its messages: its name and namespace, the event queue, the decoding,
+    size limits and rejection counting of what arrives, and the router's state (lost / back) with its
+    listeners. :class:`Node` carries it over Zenoh, ``memory_bus.MemoryNode`` in memory."""
 
-    def __init__(self, name: str, bus: BusConfig | None = None, logger: logging.Logger | None = None):
+    def __init__(self, name: str, namespace: str, logger: logging.Logger | None = None):
         self.name = name
-        self.bus = bus or BusConfig.from_env()
-        self.ns = self.bus.namespace
+        self.ns = namespace
         self.log = logger or logging.getLogger(f"ballplate.{name}")
         self.rejections = Rejections(self.log)
         self.events: "queue.Queue[Event]" = queue.Queue()
-        self.session: zenoh.Session | None = None
-        self._declared: list[Any] = []
         self._closed = threading.Event()
-        # the session's router (client mode): Zenoh reports the transport's end (TCP close: ~ms; a silent
-        # router: its lease), the services stop commanding and the robot goes to its safe state
-        self._routers: set[str] = set()
+        # the router: when it is lost the services stop commanding and the robot goes to its safe state
         self._router_lock = threading.Lock()
         self.router_lost_at: float | None = None   # time.monotonic() of the latest loss, None while connected
         self.router_losses = 0
-        self.router_listeners: list[Callable[[bool], None]] = []   # called in Zenoh's thread on loss / return
+        self.router_listeners: list[Callable[[bool], None]] = []   # called in the transport's thread on loss / return
+
+    def _router_where(self) -> str:
+        """Where the router is, for the log and :data:`ROUTER` events."""
+        raise NotImplementedError
+
+    def _decoded(self, spec: keys.KeySpec, payload: Any) -> msgs.Message | None:
+        """``payload`` (bytes, or Zenoh's ZBytes) on ``spec``'s key as a valid message; None (counted per key and
+        logged) if it is over the key's size limit, undecodable or invalid."""
+        n = len(payload)
+        if n > spec.max_payload:   # before any copy or decoding: an oversized payload costs nothing more
+            self.rejections.add(spec.name, f"payload of {n} B over the key's limit of {spec.max_payload} B")
+            return None
+        try:
+            return msgs.decode(spec.schema, bytes(payload))
+        except msgs.MessageError as exc:
+            self.rejections.add(spec.name, str(exc))
+        except Exception as exc:  # anything else a hostile payload can provoke
+            self.rejections.add(spec.name, f"undecodable: {type(exc).__name__}")
+        return None
+
+    def _receiver(self, spec: keys.KeySpec, sink: Callable[[Event], None]) -> Callable[[str, Any], None]:
+        """``(key, payload) -> None``: a subscriber's body, valid messages of ``spec`` into ``sink``."""
+        def receive(key: str, payload: Any) -> None:
+            msg = self._decoded(spec, payload)
+            if msg is not None:
+                sink(Event(spec.name, key, msg))
+        return receive
+
+    def _record_router(self, connected: bool) -> None:
+        """The router state changed (the caller holds ``_router_lock``)."""
+        if not connected:
+            self.router_lost_at = time.monotonic()
+            self.router_losses += 1
+        else:
+            self.router_lost_at = None
+
+    def _announce_router(self, connected: bool) -> None:
+        """Log a change of the router state and tell the listeners (the first connection is no news)."""
+        if self._closed.is_set() or (connected and not self.router_losses):
+            return
+        where = self._router_where()
+        if connected:
+            if self.router_losses:
+                self.log.warning("Zenoh router at %s is back (session reconnected)", where)
+        else:
+            self.log.error("lost the Zenoh router at %s", where)
+        for fn in list(self.router_listeners):
+            try:
+                fn(connected)
+            except Exception:   # a listener must not break the transport's thread
+                self.log.exception("router listener failed")
+
+    def watch_router(self, handler: Callable[[Event], None] | None = None) -> None:
+        """Router loss and return as events, Event(ROUTER, endpoints, msg=False / True), by default into
+        :attr:`events` (the service's main loop sees them in order with the messages)."""
+        sink = handler or self.events.put
+        where = self._router_where()
+        self.router_listeners.append(lambda ok: sink(Event(ROUTER, where, ok)))
+
+    @property
+    def router_ok(self) -> bool:
+        """True while the session is connected to a router (always True for a peer-mode node)."""
+        with self._router_lock:   # (a loss observed and not recovered: not merely "no transport reported yet")
+            return self.router_lost_at is None
+
+
+class Node(NodeBase):
+    """One process's presence on the bus."""
+
+    def __init__(self, name: str, bus: BusConfig | None = None, logger: logging.Logger | None = None):
+        self.bus = bus or BusConfig.from_env()
+        super().__init__(name, self.bus.namespace, logger)
+        self.session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        # the session's router (client mode): Zenoh reports the transport's end (TCP close: ~ms; a silent
+        # router: its lease)
+        self._routers: set[str] = set()
 
     # -------------------------------------------------------------- lifecycle
     def open(self, timeout: float | None = None) -> "Node":
@@ -256,37 +338,11 @@ class Node:
             now = bool(self._routers)
             if was == now:
                 return
-            if not now:
-                self.router_lost_at = time.monotonic()
-                self.router_losses += 1
-            else:
-                self.router_lost_at = None
-        if self._closed.is_set() or (now and not self.router_losses):   # the first connection is no news
-            return
-        where = ", ".join(self.bus.connect)
-        if now:
-            if self.router_losses:
-                self.log.warning("Zenoh router at %s is back (session reconnected)", where)
-        else:
-            self.log.error("lost the Zenoh router at %s", where)
-        for fn in list(self.router_listeners):
-            try:
-                fn(now)
-            except Exception:   # a listener must not break Zenoh's thread
-                self.log.exception("router listener failed")
+            self._record_router(now)
+        self._announce_router(now)
 
-    def watch_router(self, handler: Callable[[Event], None] | None = None) -> None:
-        """Router loss and return as events, Event(ROUTER, endpoints, msg=False / True), by default into
-        :attr:`events` (the service's main loop sees them in order with the messages)."""
-        sink = handler or self.events.put
-        where = ", ".join(self.bus.connect)
-        self.router_listeners.append(lambda ok: sink(Event(ROUTER, where, ok)))
-
-    @property
-    def router_ok(self) -> bool:
-        """True while the session is connected to a router (always True for a peer-mode node)."""
-        with self._router_lock:   # (a loss observed and not recovered: not merely "no transport reported yet")
-            return self.router_lost_at is None
+    def _router_where(self) -> str:
+        return ", ".join(self.bus.connect)
 
     def close(self) -> None:
         """Undeclare everything and close the session (a session left open hangs the process on exit)."""
@@ -326,25 +382,10 @@ class Node:
         default, into :attr:`events`. Invalid ones are counted and logged."""
         assert self.session is not None and spec.schema is not None
         key = spec.wildcard(self.ns) if wildcard else spec.key(self.ns, **fields)
-        schema, sink = spec.schema, handler or self.events.put
-
-        limit = spec.max_payload
+        receive = self._receiver(spec, handler or self.events.put)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            k = str(sample.key_expr)
-            n = len(sample.payload)
-            if n > limit:   # before any copy or decoding: an oversized payload costs nothing more
-                self.rejections.add(spec.name, f"payload of {n} B over the key's limit of {limit} B")
-                return
-            try:
-                msg = msgs.decode(schema, sample.payload.to_bytes())
-            except msgs.MessageError as exc:
-                self.rejections.add(spec.name, str(exc))
-                return
-            except Exception as exc:  # anything else a hostile payload can provoke
-                self.rejections.add(spec.name, f"undecodable: {type(exc).__name__}")
-                return
-            sink(Event(spec.name, k, msg))
+            receive(str(sample.key_expr), sample.payload)
 
         self._declared.append(self.session.declare_subscriber(key, _in_order(on_sample)))
 
@@ -425,34 +466,11 @@ def service_node(name: str, bus: BusConfig, logger: logging.Logger) -> Iterator[
         node.close()
 
 
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
-LOG_DATEFMT = "%Y-%m-%d %H:%M:%S"
-
-
-def log_format(process: str) -> str:
-    """The one log line format of every process of the stack (services, router, launcher): local date and
-    time to the millisecond, the process (stack name and pid), level, logger, message. E.g.
-    ``2026-12-17 17:50:01.123 servo[4242] WARNING ballplate.servo: watchdog tripped``."""
-    return f"%(asctime)s.%(msecs)03d {process.replace('%', '%%')}[%(process)d] %(levelname)s %(name)s: %(message)s"
-
-
-def log_formatter(process: str) -> logging.Formatter:
-    return logging.Formatter(log_format(process), datefmt=LOG_DATEFMT)
-
-
-def log_level(level: str | None = None) -> str:
-    """``level``, else $BALLPLATE_LOG (what ``ballplate --log-level`` sets for itself and its children),
-    else INFO; a ValueError names a level that is none of :data:`LOG_LEVELS`."""
-    value = (level or os.environ.get("BALLPLATE_LOG") or "INFO").strip().upper()
-    if value not in LOG_LEVELS:
-        raise ValueError(f"log level {value!r} is not one of {', '.join(LOG_LEVELS)}")
-    return value
-
-
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
-    logging.basicConfig(level=log_level(level), format=log_format(name), datefmt=LOG_DATEFMT)
+    """The process's logging in the one format (:mod:`ballplate_runtime.logs`), Zenoh's own at error level."""
+    logger = logs.setup_logging(name, level)
     zenoh.init_log_from_env_or("error")
-    return logging.getLogger(f"ballplate.{name}")
+    return logger
 
 
 def payload_filters() -> list[dict[str, Any]]:

@@ -2,7 +2,7 @@
 # Run the compose stack for real under podman + runc, on a machine without Docker or a registry.
 #
 #   deploy/podman-run.sh [--smoke] [--secure] [--run-dir DIR] [--scenario S] [--driver D] [--seed N]
-#                        [--duration S] [--exit-from SERVICE] [--keep-images]
+#                        [--duration S] [--exit-from SERVICE] [--kill-router S] [--keep-images]
 #
 #   --smoke        container plumbing only: the real image, network, DNS, healthcheck, volumes, SIGTERM and
 #                  exit-code path, with tiny bus probes instead of the services (router = ballplate_runtime.bus
@@ -20,6 +20,9 @@
 #                  that the robot received none of them.
 #   --run-dir DIR  the run directory mounted at /run-dir (default: a new one under $WORK); kept afterwards.
 #   --exit-from S  the service whose exit ends the run and gives the exit status (default: high-level).
+#   --kill-router S  a router crash mid-run: S wall seconds after the high level starts tracking, its process
+#                  gets SIGKILL from the host; compose's restart policy (unless-stopped) brings it back, and the
+#                  stack must recover by itself (DIR/logs/router-kill.txt: when; router-restarts.txt: how often).
 #   --keep-images  keep $WORK/storage (base + stack images) for a faster next run; otherwise all podman
 #                  state is removed at the end.
 #
@@ -38,7 +41,7 @@ WORK="${BALLPLATE_PODMAN_WORK:-/tmp/ballplate-podman}"
 IMAGE="${BALLPLATE_IMAGE:-localhost/ballplate:latest}"
 BASE="${BALLPLATE_BASE_IMAGE:-localhost/debian:bookworm}"
 PY="${PYTHON:-python3}"
-SMOKE=0 SECURE=0 KEEP=0 RUN_DIR="" EXIT_FROM="high-level"
+SMOKE=0 SECURE=0 KEEP=0 RUN_DIR="" EXIT_FROM="high-level" KILL_ROUTER=""
 declare -a CONFIG_ARGS=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -47,13 +50,18 @@ while [ $# -gt 0 ]; do
     --keep-images) KEEP=1 ;;
     --run-dir) RUN_DIR="$2"; shift ;;
     --exit-from) EXIT_FROM="$2"; shift ;;
+    --kill-router) KILL_ROUTER="$2"; shift ;;
     --scenario|--driver|--seed|--duration) CONFIG_ARGS+=("$1" "$2"); shift ;;
-    -h|--help) sed -n '2,35p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,38p' "$0"; exit 0 ;;
     *) echo "podman-run.sh: unknown argument $1" >&2; exit 2 ;;
   esac
   shift
 done
 [ "$(id -u)" = 0 ] || { echo "podman-run.sh: needs root (rootful podman)" >&2; exit 2; }
+if [ -n "$KILL_ROUTER" ]; then
+  [[ "$KILL_ROUTER" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "podman-run.sh: --kill-router needs seconds (got $KILL_ROUTER)" >&2; exit 2; }
+  [ "$SMOKE" = 0 ] || { echo "podman-run.sh: --kill-router needs the real stack, not --smoke" >&2; exit 2; }
+fi
 # debootstrap, iptables/nft (netavark) and friends live in sbin, which a minimal PATH (CI's env -i) leaves out
 for d in /usr/local/sbin /usr/sbin /sbin; do case ":$PATH:" in *":$d:"*) ;; *) PATH="$PATH:$d" ;; esac; done
 export PATH
@@ -114,6 +122,7 @@ cleanup() {
   local rc=$?
   set +e
   if [ -n "${HC_PID:-}" ]; then kill "$HC_PID" 2>/dev/null; wait "$HC_PID" 2>/dev/null; fi
+  if [ -n "${KILL_PID:-}" ]; then kill "$KILL_PID" 2>/dev/null; wait "$KILL_PID" 2>/dev/null; fi
   if [ -n "$API_PID" ]; then
     DOCKER_HOST="unix://$WORK/podman.sock" "$COMPOSE" "${COMPOSE_ARGS[@]}" down --volumes --timeout 20 \
       >>"$RUN_DIR/logs/compose-down.log" 2>&1
@@ -247,14 +256,69 @@ NO_SYSTEMD=0; [ -S /run/systemd/private ] || NO_SYSTEMD=1
     sleep 1
   done ) &
 HC_PID=$!
+KILL_PID=""
+container_of() { podman ps -q --filter "label=com.docker.compose.service=$1" 2>/dev/null | head -1; }
+router_killer() {   # --kill-router: a crash of the router's process, as the kernel's OOM killer would do it
+  local hl="" rt="" pid=""
+  for _ in $(seq 1200); do   # up to 10 min for the image's start and the high level's plan
+    hl="$(container_of high-level)"
+    [ -n "$hl" ] && podman logs "$hl" 2>&1 | grep -q -- "-> tracking" && break
+    sleep 0.5
+  done
+  sleep "$KILL_ROUTER"
+  rt="$(container_of router)"
+  pid="$(podman inspect --format '{{.State.Pid}}' "$rt" 2>/dev/null || true)"
+  if [ -n "$pid" ] && [ "$pid" != 0 ] && kill -9 "$pid"; then
+    echo "router process (host pid $pid) killed at $(date -u +%FT%T.%N)" >"$RUN_DIR/logs/router-kill.txt"
+  else
+    echo "router process not found to kill" >"$RUN_DIR/logs/router-kill.txt"
+  fi
+}
+if [ -n "$KILL_ROUTER" ]; then router_killer & KILL_PID=$!; fi
 RC=0
 IP_FORWARD_BEFORE="$(cat /proc/sys/net/ipv4/ip_forward)"
 compose_up() {
   "$COMPOSE" "${COMPOSE_ARGS[@]}" up --abort-on-container-exit --exit-code-from "$EXIT_FROM" \
     >"$RUN_DIR/logs/compose-up.log" 2>&1 || RC=$?
 }
-step "compose up (to $EXIT_FROM's exit)" compose_up
+# --kill-router: compose's --abort-on-container-exit would end the run at the router's crash even though its
+# restart policy brings it back, so the stack is started detached and watched here instead: the run ends at
+# $EXIT_FROM's exit (its code is the result), or fails when another service exits first or the router stays
+# down (not restarted within 30 s).
+container_any() { podman ps -a -q --filter "label=com.docker.compose.service=$1" 2>/dev/null | head -1; }
+compose_up_watched() {
+  "$COMPOSE" "${COMPOSE_ARGS[@]}" up -d >"$RUN_DIR/logs/compose-up.log" 2>&1 || { RC=$?; return; }
+  local router_down=0 id state code s
+  while :; do
+    id="$(container_any "$EXIT_FROM")"
+    read -r state code < <(podman inspect --format '{{.State.Status}} {{.State.ExitCode}}' "$id" 2>/dev/null || echo "gone 1")
+    if [ "$state" = exited ] || [ "$state" = stopped ] || [ "$state" = gone ]; then
+      RC="$code"; echo "$EXIT_FROM exited with code $code" >>"$RUN_DIR/logs/compose-up.log"; return
+    fi
+    for s in robot servo high-level; do
+      [ "$s" = "$EXIT_FROM" ] && continue
+      id="$(container_any "$s")"
+      state="$(podman inspect --format '{{.State.Status}}' "$id" 2>/dev/null || echo gone)"
+      case "$state" in exited|stopped|gone)
+        RC=1; echo "$s exited before $EXIT_FROM: the run failed" >>"$RUN_DIR/logs/compose-up.log"; return ;;
+      esac
+    done
+    state="$(podman inspect --format '{{.State.Status}}' "$(container_any router)" 2>/dev/null || echo gone)"
+    if [ "$state" = running ]; then router_down=0; else router_down=$((router_down + 1)); fi
+    if [ "$router_down" -gt 30 ]; then
+      RC=1; echo "the router stayed down for 30 s (not restarted): the run failed" >>"$RUN_DIR/logs/compose-up.log"
+      return
+    fi
+    sleep 1
+  done
+}
+if [ -n "$KILL_ROUTER" ]; then
+  step "compose up -d, watched (to $EXIT_FROM's exit; router killed mid-run)" compose_up_watched
+else
+  step "compose up (to $EXIT_FROM's exit)" compose_up
+fi
 if [ -n "$HC_PID" ]; then kill "$HC_PID" 2>/dev/null; wait "$HC_PID" 2>/dev/null || true; HC_PID=""; fi
+if [ -n "$KILL_PID" ]; then kill "$KILL_PID" 2>/dev/null || true; wait "$KILL_PID" 2>/dev/null || true; fi
 for s in router robot servo high-level; do
   "$COMPOSE" "${COMPOSE_ARGS[@]}" logs --no-color --no-log-prefix "$s" >"$RUN_DIR/logs/$s.log" 2>&1 || true
 done
@@ -264,6 +328,9 @@ for id in $(podman ps -a -q --filter label=com.docker.compose.project=ballplate 
   podman inspect --format '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}' \
     "$id" 2>/dev/null || true
 done >"$RUN_DIR/logs/exit-codes.txt"
+for id in $(podman ps -a -q --filter label=com.docker.compose.service=router 2>/dev/null); do
+  podman inspect --format '{{.RestartCount}}' "$id" 2>/dev/null || true
+done >"$RUN_DIR/logs/router-restarts.txt"
 compose_down() { "$COMPOSE" "${COMPOSE_ARGS[@]}" down --volumes --timeout 20 >>"$RUN_DIR/logs/compose-down.log" 2>&1; }
 step "compose down" compose_down
 if [ "$SMOKE" = 1 ] && [ "$RC" = 0 ]; then

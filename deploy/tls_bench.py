@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """What mutual TLS costs (issue #15): a zenoh-python router in its own process and an echo client, as
-``ballplate.bench.zenoh_rtt_us``; session open time (10) and round trips of 64 B (200) and a stereo pair (50),
+``ballplate.lab.bench.zenoh_rtt_us``; session open time (10) and round trips of 64 B (200) and a stereo pair (50),
 plain TCP (shared memory on and off), mutual TLS, and mutual TLS with the generated ACL.
 
     python deploy/tls_bench.py SCRATCH_DIR        # certificates go to SCRATCH_DIR/sec

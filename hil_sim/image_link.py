@@ -1,6 +1,6 @@
 """The link from the simulated stereo head to the bus: latency, jitter and loss of whole stereo pairs.
 
-The robot process (:class:`hil_sim.robot_process.RobotLoop`) hands every captured pair to :meth:`ImageLink.push`
+The robot process (:class:`hil_sim.process.loop.RobotLoop`) hands every captured pair to :meth:`ImageLink.push`
 and asks :meth:`ImageLink.pop` once per control period for the pair to publish now. A pair captured at driver
 time ``t`` is due at ``t + image.latency_ms + u * image.jitter_ms`` (``u`` uniform in [0, 1), seeded) and is
 published at the first control period whose driver time is >= its due time: the delay a service sees is rounded

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ballplate import bench
+from ballplate.lab import bench
 from tests.support import ballplate as ballplate_cmd
 
 STATS = {"n", "min", "median", "p99", "max"}

@@ -346,7 +346,7 @@ def test_resume_skips_finished_trials_and_ctrl_c_leaves_a_consistent_campaign(ca
 
 
 def test_the_bench_figure_is_asked_for_by_name_only():
-    from ballplate import bench
+    from ballplate.lab import bench
 
     assert bench.parse_only("campaign_trials_per_hour") == {"campaign_trials_per_hour"}
     assert "campaign_trials_per_hour" not in bench.FIGURES          # minutes of wall: never in the default set

@@ -21,7 +21,7 @@ def test_a_known_name_or_a_driver_path_is_accepted_and_reaches_the_robot_config(
     cfg = RunConfig.build("regulation", driver=CUSTOM)
     assert cfg.robot_config("/tmp/x")["driver"] == CUSTOM
     # what the robot process will do with it: load the class and build its config (no process started)
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
 
     from tests.custom_driver import TaggedKinematicDriver
     rp = RobotProcessConfig.from_dict(cfg.robot_config("/tmp/x"))
@@ -33,7 +33,7 @@ def test_a_known_name_or_a_driver_path_is_accepted_and_reaches_the_robot_config(
     ("tests.no_such_module:Driver", "cannot load"),
     ("tests.custom_driver:Missing", "cannot load"),
     ("tests.custom_driver:NotADriver", "is not a RobotDriver"),
-    ("hil_sim.driver:SimulatedDriver", "is abstract"),
+    ("hil_sim.simulated:SimulatedDriver", "is abstract"),
 ])
 def test_a_driver_that_is_not_one_is_refused(driver, why):
     with pytest.raises(ScenarioError, match=why):

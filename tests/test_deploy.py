@@ -231,7 +231,7 @@ def container_run():
 
 
 def test_container_configs_are_the_run_configs_with_container_paths(tmp_path):
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
     from services.highlevel.config import HighLevelConfig
     from services.servo.config import ServoConfig
 
@@ -389,8 +389,9 @@ def run_streaming(argv: list[str], env: dict[str, str], say, timeout: float = 24
 @pytest.mark.timeout(2 * 2400 + 120)   # two podman runs, each capped at 2400 s by run_streaming: under load they outlast the 900 s default
 def test_paper_test_1_across_containers(tmp_path, request):
     """The paper's Test 1 for real, one container per process under podman + runc, secured (usrpwd + ACL):
-    configs from RunConfig, compose up until the high level's done ends it, report.json on the host. Then a
-    run capped before done must fail (the high level exits 1, so --exit-code-from cannot hide it); that
+    configs from RunConfig, compose up until the high level's done ends it, report.json on the host. Again
+    with the router's process killed mid-run (the stack recovers by itself). Then a run capped before done must
+    fail (the high level exits 1, so --exit-code-from cannot hide it); that
     second run also removes every podman state the first one kept."""
     if os.environ.get("BALLPLATE_CONTAINER_TESTS") == "0":
         pytest.skip("BALLPLATE_CONTAINER_TESTS=0: Test 1 across containers disabled")
@@ -405,9 +406,13 @@ def test_paper_test_1_across_containers(tmp_path, request):
     say = terminal_line(request)
     say("containers: deploy/podman-run.sh installs podman, builds a Debian base image by debootstrap and the "
         "stack's image (no registry here: about 5 minutes the first time), then runs Test 1 in 4 containers")
+    killed = None
     try:
         ok = run_streaming(script + ["--secure", "--keep-images", "--run-dir", str(tmp_path / "t1")], env, say)
-    finally:   # without --keep-images: this run cleans up after both
+        if ok.returncode == 0:   # the router container crashes mid-run; its restart policy brings it back
+            killed = run_streaming(script + ["--secure", "--keep-images", "--kill-router", "2", "--run-dir",
+                                             str(tmp_path / "router-killed")], env, say)
+    finally:   # without --keep-images: this run cleans up after all
         capped = run_streaming(script + ["--driver", "kinematic", "--duration", "2", "--run-dir",
                                          str(tmp_path / "capped")], env, say)
         storage_left = (work / "storage").exists()
@@ -425,6 +430,22 @@ def test_paper_test_1_across_containers(tmp_path, request):
     assert {n: p["returncode"] for n, p in rep["processes"].items()} == {n: 0 for n in SERVICES}
     assert "phase settling -> done" in (tmp_path / "t1" / "logs" / "high-level.log").read_text()
     assert rep["container_timings"]["exit_code"] == 0
+    # the router's process killed 2 s into tracking: compose restarts it (unless-stopped), every client
+    # reconnects by itself, the robot held the plate level meanwhile and lockstep resumes: Test 1 completes
+    assert killed is not None and killed.returncode == 0, killed.stderr[-4000:] if killed else "not run"
+    kd = tmp_path / "router-killed"
+    assert (kd / "logs" / "router-kill.txt").read_text().startswith("router process (host pid")
+    assert int((kd / "logs" / "router-restarts.txt").read_text().split()[0]) >= 1
+    rep_k = json.loads((kd / "report.json").read_text())
+    mk = rep_k["metrics"]
+    print(f"containers Test 1, router killed mid-run: {rep_k['status']} ({rep_k['end_reason']}), final position "
+          f"error {mk.get('final_position_error')}, d_r {mk.get('final_orientation_error')}")
+    assert rep_k["status"] == "completed" and rep_k["end_reason"].startswith("high level done"), rep_k["end_reason"]
+    assert mk["ball_on_plate"] and mk["final_position_error"] <= 0.005 and mk["final_orientation_error"] <= 0.05, mk
+    robot_log = (kd / "logs" / "robot.log").read_text()
+    assert "lost the Zenoh router" in robot_log and "safe state: plate level" in robot_log
+    assert "is back (session reconnected)" in robot_log and "resuming" in robot_log
+    assert "router back: commanding again" in (kd / "logs" / "servo.log").read_text()
     assert capped.returncode == 1, capped.stderr[-4000:]
     rep2 = json.loads((tmp_path / "capped" / "report.json").read_text())
     assert rep2["status"] == "failed" and "never done" in rep2["end_reason"]
@@ -495,7 +516,7 @@ def test_packaged_templates_are_the_deploy_files():
 def test_deploy_init_writes_what_compose_needs(tmp_path, secure):
     """From the installed command: DIR holds compose files, process configs, credentials and a .env, so that
     compose, run in DIR with no -f and no environment of ours, resolves the whole deployment."""
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
     from services.highlevel.config import HighLevelConfig
     from services.servo.config import ServoConfig
 

@@ -1,4 +1,4 @@
-"""Fault injection (``ballplate run --fault SPEC``, :mod:`ballplate.faults`) and records that survive a SIGTERM.
+"""Fault injection (``ballplate run --fault SPEC``, :mod:`ballplate.lab.faults`) and records that survive a SIGTERM.
 
 The first tests are unit tests (grammar, validation, the robot's image blackout, the outcome measures). The
 ``e2e`` ones run the real stack through the ``ballplate`` command, one run per fault shared by several tests
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ballplate import faults
+from ballplate.lab import faults
 from ballplate.report import GROUND_TRUTH_COLUMNS, read_csv
 from ballplate.scenarios import FaultSpec, ScenarioError
 from ballplate_common import messages as m
@@ -102,7 +102,7 @@ def test_the_robot_publishes_no_images_during_a_blackout():
     assert not np.any((s >= 0.4 - 1e-9) & (s < 0.8 - 1e-9))             # none in [0.4, 0.8)
     assert np.any(np.isclose(s, 0.38)) and np.any(np.isclose(s, 0.8))     # 50 Hz right up to it and from its end
     assert np.allclose(np.diff(s[s < 0.39]), 0.02) and np.allclose(np.diff(s[s >= 0.8]), 0.02)
-    (w,) = loop.blackouts.values()
+    (w,) = loop.blackouts.summary()
     assert w["withheld"] == 20 and math.isclose(w["first_withheld"], 0.4) and math.isclose(w["last_withheld"], 0.78)
 
 

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from ballplate import faults
+from ballplate.lab.faults import flood as flooder
 from ballplate_common import messages as msgs
 from ballplate_common.station import StationConfig
 
@@ -44,14 +44,14 @@ def test_every_flood_payload_is_invalid_and_every_category_is_there():
     for its key's schema; the service-layer ones (joint states) decode but name other joints or exceed the
     joint limits."""
     arm = StationConfig().arm_model()
-    templates = faults._templates(list(arm.joint_names))
+    templates = flooder._templates(list(arm.joint_names))
     limits = (np.asarray(arm.limits.lower, float), np.asarray(arm.limits.upper, float))
     rng = np.random.default_rng(3)
     by_schema = {m.schema_name(): m for m in msgs.ALL_MESSAGES}
     assert set(templates) == set(by_schema)
     for schema, cls in by_schema.items():
-        payloads = faults.flood_payloads(schema, 200, rng, templates, limits)
-        assert {c for _, c, _ in payloads} >= set(faults.CATEGORIES)
+        payloads = flooder.flood_payloads(schema, 200, rng, templates, limits)
+        assert {c for _, c, _ in payloads} >= set(flooder.CATEGORIES)
         for p, cat, layer in payloads:
             if layer == "schema":
                 with pytest.raises(msgs.MessageError):
@@ -65,7 +65,7 @@ def test_every_flood_payload_is_invalid_and_every_category_is_there():
 
 def test_the_flooder_refuses_a_non_loopback_router():
     with pytest.raises(ValueError, match="loopback"):
-        faults.flood("tcp/10.1.2.3:7447", [], count=10, duration=1.0)
+        flooder.flood("tcp/10.1.2.3:7447", [], count=10, duration=1.0)
 
 
 def _wait_for(pred, timeout: float, proc: subprocess.Popen, what: str) -> None:
@@ -97,7 +97,7 @@ def flooded(tmp_path_factory) -> dict:
             m = re.search(r"router listening on (tcp/127\.0\.0\.1:\d+)", launcher_log.read_text())
             assert m, launcher_log.read_text()
             summary_file = tmp / "flood.json"
-            flood = subprocess.run([sys.executable, "-m", "ballplate.faults", "flood", "--connect", m[1], "--keys",
+            flood = subprocess.run([sys.executable, "-m", "ballplate.lab.faults", "flood", "--connect", m[1], "--keys",
                                     str(keys_json), "--count", str(COUNT), "--duration", str(FLOOD_WALL),
                                     "--seed", "7", "--out", str(summary_file)],
                                    capture_output=True, text=True, timeout=300)
@@ -120,7 +120,7 @@ def test_the_flood_was_big_and_hostile(flooded):
     assert set(sent["by_key"]) == data_keys                       # every data key of `ballplate keys --json`
     assert all(v["schema"] + v["service"] >= 500 for v in sent["by_key"].values())
     cats = sent["by_category"]
-    assert set(cats) >= set(faults.CATEGORIES) | {"service_range"}
+    assert set(cats) >= set(flooder.CATEGORIES) | {"service_range"}
     assert min(cats[c] for c in ("random_bytes", "wrong_version", "nan", "infinite", "out_of_range")) >= 500
     # the flood ran while the maneuver did, not after it
     assert "tracking" in flooded["phase_after_flood"] or "coasting" in flooded["phase_after_flood"]

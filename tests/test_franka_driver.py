@@ -272,7 +272,7 @@ def test_config_refuses_a_port_and_a_camera() -> None:
     with pytest.raises(ValueError, match="no camera"):
         FrankaDriverConfig(images=True)
     from hil_sim.driver import ConfigError
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
 
     with pytest.raises(ConfigError, match="no camera"):      # a robot process config says so, in one line
         RobotProcessConfig(driver="franka", driver_config={"images": True})
@@ -283,7 +283,9 @@ def test_config_refuses_a_port_and_a_camera() -> None:
 def test_robot_process_runs_the_fr3_and_fails_naming_a_reflex(strict_server) -> None:
     """The robot process (realtime, no bus) over the FR3: a reflex mid-run ends it with exit status 1 and the
     cause in its lifecycle state, as `ballplate run` reports a robot process that failed."""
-    from hil_sim.robot_process import LoopIO, RobotLoop, RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.process.io import LoopIO
+    from hil_sim.process.loop import RobotLoop
 
     class Capture(LoopIO):
         def __init__(self) -> None:

@@ -4,6 +4,7 @@ inputs, and checkpoint round trip / resume."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -22,8 +23,9 @@ from ballplate_common.station import StationConfig
 from ballplate_common.vision.filter import BallFilter, FilterConfig
 from services.highlevel import checkpoint
 from services.highlevel.config import HighLevelConfig
+from services.highlevel.core import HighLevel
 from services.highlevel.odometry import OrientationOdometry
-from services.highlevel.service import HighLevel
+from services.highlevel.state import HighLevelState
 from services.servo.config import ConfigError
 
 FRAME = 0.02
@@ -477,7 +479,7 @@ def test_killed_high_level_resumes_where_it_stopped(tmp_path, arm):
     assert np.array_equal(hl.odometry.R.ravel(), np.asarray(saved["odometry"]["R"]))
     assert hl.controller.zeta.tolist() == saved["controller"]["zeta"]
     assert hl.estimator.filter.to_dict()["x"] == saved["estimator"]["filter"]["x"]
-    assert hl.state(saved["stamp"])["plan_record"] == saved["plan_record"]
+    assert hl.state.to_dict()["plan_record"] == saved["plan_record"]
     b.step()
     # the trajectory continues at the current time, from the same start time (not restarted)
     st = b.statuses[-1]
@@ -514,6 +516,23 @@ def test_a_checkpoint_from_another_run_is_not_resumed(tmp_path, arm):
     assert checkpoint.load(tmp_path / "checkpoint.json")["stamp"] < 0.2  # ...until our own first one
 
 
+def test_the_checkpoint_is_the_run_state_and_restores_to_the_same(tmp_path, arm):
+    """checkpoint.json holds every field of HighLevelState, under its name, and nothing else; a fresh high level
+    restored from it writes the same checkpoint. The state is written through ``state`` only."""
+    cfg = make_test1_config(tmp_path, checkpoint_every=10)
+    a = Loop(arm, cfg, BallSim(TEST1["start"]))
+    a.run_until(lambda lp: lp.hl.phase == "tracking", 5.0)
+    for _ in range(20):
+        a.step()
+    saved = checkpoint.load(tmp_path / "checkpoint.json")
+    assert list(saved) == [f.name for f in dataclasses.fields(HighLevelState)]
+    b = Loop(arm, make_test1_config(tmp_path / "b"), BallSim(TEST1["start"]))
+    b.hl.restore(saved)
+    assert b.hl.state.to_dict() == saved and b.hl.phase == "tracking"
+    with pytest.raises(AttributeError, match="run state"):
+        b.hl.phase = "done"
+
+
 # --------------------------------------------------------------------------------------------- safe plans
 OBLIQUE = tuple(float(v) for v in
                 __import__("scipy.spatial.transform", fromlist=["Rotation"]).Rotation.from_rotvec(
@@ -536,7 +555,7 @@ def test_a_plan_that_leaves_the_workspace_is_refused_and_the_ball_held(tmp_path,
     for _ in range(100):                                           # 2 s later: held where it was, still inside
         loop.step()
     assert np.linalg.norm(loop.sim.q - (0.05, 0.05)) < 0.01 and not loop.statuses[-1].done
-    assert hl.state(loop.t)["refused"] == hl.refused               # kept across a restart too
+    assert hl.state.to_dict()["refused"] == hl.refused             # kept across a restart too
     # on the bus: an error state with the reason, once (the launcher ends the run failed on it)
     from services.highlevel.service import HighLevelService
 
@@ -578,7 +597,7 @@ def test_test_2s_published_path_needs_its_own_bound(tmp_path, arm):
 
 
 def test_a_trajectory_that_leaves_the_workspace_is_caught_between_waypoints():
-    from services.highlevel.service import workspace_violation
+    from services.highlevel.maneuver import workspace_violation
 
     class Overshoot:   # a time law that swings past the last waypoint (ruckig's does not, this one does)
         duration = 1.0

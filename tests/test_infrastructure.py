@@ -18,7 +18,9 @@ import pytest
 
 from ballplate_common import keys
 from ballplate_common import messages as m
-from hil_sim.robot_process import LoopIO, RobotLoop, RobotProcessConfig
+from hil_sim.process.config import RobotProcessConfig
+from hil_sim.process.io import LoopIO
+from hil_sim.process.loop import RobotLoop
 
 PERIOD = 0.005
 
@@ -445,7 +447,7 @@ def test_losing_the_router_ends_the_run_failed_naming_it_with_the_plate_level(wh
 
 
 def faults_level_tol() -> float:
-    from ballplate import faults
+    from ballplate.lab import faults
 
     return faults.LEVEL_TOL
 

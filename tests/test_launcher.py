@@ -576,3 +576,37 @@ def test_ballplate_run_that_never_sees_the_ball_exits_1_saying_so(tmp_path):
     assert f"failed - {rep['end_reason']}" in proc.stderr and proc.stdout == ""
     assert rep["metrics"]["believed_final_position_error"] is None          # it had no belief about the ball
     assert rep["metrics"].get("vision_frames", 0) == 0
+
+
+# ------------------------------------------------------------------ typed child configs
+@pytest.mark.parametrize("scenario, clock, ball", [("paper-test-1", "lockstep", "marked"),
+                                                   ("paper-test-2", "realtime", "plain"),
+                                                   ("regulation", "lockstep", "plain")])
+def test_the_launcher_builds_each_childs_typed_config_and_writes_all_of_it(tmp_path, scenario, clock, ball):
+    """Every child's config is its process's own Config, built in the launcher (before anything starts), and
+    the file the child reads holds every field of it: the process rebuilds exactly that config."""
+    from dataclasses import fields
+
+    from ballplate.processes import process_module
+
+    cfg = RunConfig.build(scenario, clock=clock, ball=ball, realism="paper", out_dir=str(tmp_path / "run"))
+    specs = Launcher(cfg).child_specs()
+    assert [s.name for s in specs] == ["robot", "servo", "high-level"]
+    for s in specs:
+        config_class = process_module(s.name).Config
+        assert type(s.config) is config_class
+        written = json.loads(json.dumps(s.config_json()))
+        assert set(written) == {f.name for f in fields(config_class)}
+        assert config_class.from_dict(written) == s.config
+    assert specs[0].config.clock == clock and specs[2].config.ball_markers == (ball == "marked")
+
+
+def test_a_child_config_the_launcher_got_wrong_fails_before_any_process_starts(tmp_path):
+    from ballplate.stack import LaunchError
+
+    cfg = RunConfig.build("paper-test-1", out_dir=str(tmp_path / "run"))
+    with pytest.raises(LaunchError, match=r"^servo: invalid config \(ServoConfig: unknown key\(s\) watchdog_timout"):
+        Launcher(cfg, overrides={"servo": {"watchdog_timout": 0.1}}).child_specs()
+    with pytest.raises(LaunchError, match=r"^high-level: invalid config .*max_corrections"):
+        Launcher(cfg, overrides={"high-level": {"max_corrections": "four"}}).child_specs()
+    assert not (tmp_path / "run").exists()          # nothing written, nothing started

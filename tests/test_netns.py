@@ -22,9 +22,9 @@ from pathlib import Path
 
 import pytest
 
-from ballplate import netns
-from ballplate.delay_proxy import DelayProxy, parse_hostport
-from ballplate.netns import Topology
+from ballplate.lab.delay_proxy import DelayProxy, parse_hostport
+from ballplate.lab.netns import Topology
+from ballplate.lab.netns import host as netns
 
 NAMES = ["router", "robot", "servo", "highlevel"]
 PORT = 7447
@@ -68,7 +68,7 @@ def lossy_topo():
 
 def _ping(topo: Topology, ns: str, connect: str, *, count: int, size: int = 64, window: int = 1,
           key: str = "netns_probe", timeout: float = 120) -> dict:
-    p = topo.python(ns, ["-m", "ballplate.netns", "zenoh-ping", "--connect", connect, "--key", key,
+    p = topo.python(ns, ["-m", "ballplate.lab.netns", "zenoh-ping", "--connect", connect, "--key", key,
                          "--count", str(count), "--size", str(size), "--window", str(window),
                          "--timeout", str(timeout)], stdout=subprocess.PIPE)
     out, _ = p.communicate(timeout=timeout + 30)
@@ -78,7 +78,7 @@ def _ping(topo: Topology, ns: str, connect: str, *, count: int, size: int = 64, 
 
 
 def _echo(topo: Topology, ns: str, connect: str, key: str = "netns_probe") -> subprocess.Popen:
-    return topo.python(ns, ["-m", "ballplate.netns", "zenoh-echo", "--connect", connect, "--key", key],
+    return topo.python(ns, ["-m", "ballplate.lab.netns", "zenoh-echo", "--connect", connect, "--key", key],
                        stdout=subprocess.DEVNULL)
 
 
@@ -288,7 +288,7 @@ def test_paper_test1_wiring_loss_and_delay_together(lossy_topo):
     loss = topo.add_loss("router", 2.0, peer="robot", dport=PORT)
     px = topo.start_delay_proxy("highlevel", PORT, topo.router_addr("highlevel", PORT), 10)
     # started the way a launcher would: its own Popen around topo.command()
-    echo = subprocess.Popen(topo.command("robot", [sys.executable, "-m", "ballplate.netns", "zenoh-echo"]),
+    echo = subprocess.Popen(topo.command("robot", [sys.executable, "-m", "ballplate.lab.netns", "zenoh-echo"]),
                             env={**os.environ, **topo.bus_env("robot")}, stdout=subprocess.DEVNULL)
     try:
         r = _ping(topo, "highlevel", px.endpoint, count=50, size=307_200, window=2)
@@ -397,7 +397,7 @@ def test_delay_proxy_loopback_order_and_delay():
 
 def test_delay_proxy_cli_ready_line_and_sigterm():
     echo = _EchoServer()
-    p = subprocess.Popen([sys.executable, "-m", "ballplate.delay_proxy", "--listen", "127.0.0.1:0",
+    p = subprocess.Popen([sys.executable, "-m", "ballplate.lab.delay_proxy", "--listen", "127.0.0.1:0",
                           "--target", f"tcp/127.0.0.1:{echo.port}", "--delay-ms", "3"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -1,7 +1,7 @@
 """The paper's Test 1 on the full stack with every process on its own "host" (issue #6).
 
 Router, robot (pybullet driver), servo and high level each run in their own network namespace, joined to the
-router's by veth pairs (:mod:`ballplate.netns`, :mod:`ballplate.netns_run`), lockstep clock, MTU 1500, segment
+router's by veth pairs (:mod:`ballplate.lab.netns`, :mod:`ballplate.lab.netns_run`), lockstep clock, MTU 1500, segment
 offload off (one packet per MTU-sized frame). Three runs:
 
 - baseline: no impairment (the reference for the effects printed by the other two);
@@ -29,9 +29,9 @@ from pathlib import Path
 
 import pytest
 
-from ballplate import netns
+from ballplate.lab import netns
 from ballplate.launcher import log_tail
-from ballplate.netns_run import run, summary
+from ballplate.lab.netns_run import run, summary
 from ballplate.scenarios import RunConfig
 
 pytestmark = [pytest.mark.netns, pytest.mark.e2e, pytest.mark.slow]

@@ -278,7 +278,7 @@ def test_run_option_reaches_the_robot_and_the_high_level(tmp_path):
     """`--ball marked`: the robot's renderer draws the coded pattern and the high level fuses what it sees;
     `plain` (and an old run.json without the field) leaves both process configs as they were."""
     from ballplate.scenarios import RunConfig, ScenarioError
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
     from services.highlevel.config import HighLevelConfig
 
     plain = RunConfig.build("paper-test-1")

@@ -284,7 +284,7 @@ def test_a_bad_log_level_in_the_environment_is_one_line():
 def test_log_format_escapes_the_process_name():
     import logging
 
-    from ballplate_runtime.bus import log_formatter
+    from ballplate_runtime.logs import log_formatter
 
     rec = logging.LogRecord("ballplate.x", logging.WARNING, __file__, 1, "100%% sure: %s", ("yes",), None)
     m = LINE.match(log_formatter("a%b").format(rec))

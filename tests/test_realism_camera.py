@@ -22,7 +22,9 @@ from ballplate_common.station import DEFAULT_STATION
 from ballplate_common.vision import Circle, CircleTracker, SphereView, to_plate, triangulate, triangulate_views
 from hil_sim.image_link import ImageLink
 from hil_sim.renderer import Appearance, StereoRenderer
-from hil_sim.robot_process import LoopIO, RobotLoop, RobotProcessConfig
+from hil_sim.process.config import RobotProcessConfig
+from hil_sim.process.io import LoopIO
+from hil_sim.process.loop import RobotLoop
 
 NOM = DEFAULT_STATION.stereo_rig().build()
 PARAMS = DEFAULT_STATION.params

@@ -347,7 +347,8 @@ def test_every_perturbation_on_a_moving_plate_is_deterministic_for_a_seed(name) 
 @pytest.mark.parametrize("name", DRIVERS)
 def test_every_perturbation_on_is_deterministic_for_a_seed(name, tmp_path) -> None:
     """The robot process's own loop (no bus): two runs of the same seed write identical ground_truth.csv."""
-    from hil_sim.robot_process import RobotProcessConfig, run_local
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.robot_process import run_local
 
     def run(out):
         cfg = RobotProcessConfig.from_dict({"driver": name, "duration": 0.5, "out_dir": str(out), "seed": 7,

@@ -21,7 +21,8 @@ from ballplate_common import messages as m
 from ballplate_common.station import StationConfig
 from hil_sim.driver import ConfigError
 from hil_sim.ground_truth import HEADER, read_ground_truth
-from hil_sim.robot_process import RobotProcessConfig, run_local
+from hil_sim.process.config import RobotProcessConfig
+from hil_sim.robot_process import run_local
 
 PERIOD = 0.005
 
@@ -223,7 +224,8 @@ def test_realtime_stall_is_logged_and_lived_through_without_a_burst(tmp_path, ca
     missed periods are simulated silently (ground truth keeps a row per period), the next published state is
     100 ms of simulated time later, and publishing goes on at 5 ms intervals (no burst). Every bus stamp is the
     monotonic clock at capture; the simulated time stays in GroundTruth.sim_time and ground_truth.csv."""
-    from hil_sim.robot_process import LoopIO, RobotLoop
+    from hil_sim.process.io import LoopIO
+    from hil_sim.process.loop import RobotLoop
 
     cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "clock": "realtime", "duration": 0.3,
                                         "publish_images": False, "out_dir": str(tmp_path)})

@@ -5,7 +5,7 @@
 * a real robot process (kinematic driver, realtime, rendering its 50 Hz stereo pair) behind a router with
   mutual TLS and the generated ingress + egress ACL: a session holding the servo's certificate subscribes to
   everything and receives joint states but not one image while the high level's certificate receives them;
-* every byte of those links, captured through ``ballplate.delay_proxy``, holds no private key, no
+* every byte of those links, captured through ``ballplate.lab.delay_proxy``, holds no private key, no
   certificate and no key name in clear; the control (the same capture of a plain TCP link) does show them;
 * a router config with mutual TLS refuses a plain tcp/ endpoint beside it.
 (A client without a certificate, with one of another CA, or with another identity's key cannot connect:
@@ -24,7 +24,7 @@ import pytest
 from cryptography.hazmat.primitives import serialization
 
 from ballplate import pki, security
-from ballplate.delay_proxy import DelayProxy
+from ballplate.lab.delay_proxy import DelayProxy
 from ballplate.launcher import ChildSpec, Stack
 from ballplate.router import ConfigError, RouterConfig, _refuse_plain_beside_mtls
 from ballplate_common import keys

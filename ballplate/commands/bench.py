@@ -4,7 +4,7 @@
 Measures Zenoh round trips, the renderer, the vision, a high-level frame, the planner, the servo's timer against a
 bare reference loop and the capture-to-servo latency (a realtime run of the full stack), the lockstep real-time
 factor with each process's CPU per simulated second, and realtime Test 1 under two CPU hogs (see
-``ballplate.bench``). A full run takes up to 6.5 minutes, ``--quick`` up to 80 s; ``--only`` runs the chosen
+``ballplate.lab.bench``). A full run takes up to 6.5 minutes, ``--quick`` up to 80 s; ``--only`` runs the chosen
 figures. Figures are facts of this machine under its current load (reported as load averages), never pass/fail.
 """
 from __future__ import annotations
@@ -61,7 +61,7 @@ def _check_runs(runs: str) -> Path:
 
 
 def _figures() -> tuple[str, ...]:
-    from ballplate.bench import FIGURES, OPTIONAL_FIGURES
+    from ballplate.lab.bench import FIGURES, OPTIONAL_FIGURES
 
     return (*FIGURES, *OPTIONAL_FIGURES)
 
@@ -85,7 +85,7 @@ def _realtime_overrides(priority: int, cpus: str | None) -> dict | None:
 
 
 def run(args) -> int:
-    from ballplate import bench
+    from ballplate.lab import bench
     from ballplate.cli import UserError
 
     out = _check_out(args.out) if args.out else None

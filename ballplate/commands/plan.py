@@ -44,7 +44,7 @@ def run(args) -> int:
     from ballplate.cli import UserError
     from ballplate_common.params import BallPlateParams
     from ballplate_common.planner import PlanningError, plan
-    from ballplate_common.rotations import is_rotation
+    from ballplate_common.rotations import rotation_from_row_major
 
     half = BallPlateParams().workspace_half
     points = {}
@@ -58,10 +58,10 @@ def run(args) -> int:
         if text is None:
             rotations[name] = np.eye(3)
             continue
-        R = np.array(_numbers(text, 9, f"--{name}")).reshape(3, 3)
-        if not is_rotation(R, 1e-6):
-            raise UserError(f"--{name} is not a rotation matrix (R^T R = I and det R = 1 within 1e-6)")
-        rotations[name] = R
+        try:
+            rotations[name] = rotation_from_row_major(_numbers(text, 9, f"--{name}"), f"--{name}")
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     try:
         result = plan(points["start"], points["goal"], rotations["goal-rotation"], rotations["start-rotation"], mode=args.planner)
     except PlanningError as exc:

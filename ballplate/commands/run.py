@@ -103,7 +103,7 @@ def config_from_args(args: argparse.Namespace, *, clock: str | None = None) -> R
     check_out_dir(args.out)
     calibration = load_calibration(getattr(args, "calibration", None))
     try:
-        from ballplate.faults import check_faults
+        from ballplate.lab.faults import check_faults
 
         specs = [FaultSpec.parse(f) for f in args.fault]
         check_faults(specs, clock or getattr(args, "clock", "lockstep"))

@@ -18,7 +18,7 @@ def schemas(run_parser: argparse.ArgumentParser) -> dict[str, dict]:
     import msgspec
 
     from ballplate.run_file import json_schema
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
     from services.highlevel.config import HighLevelConfig
     from services.servo.config import ServoConfig
 

@@ -1,22 +1,16 @@
 """``ballplate service NAME --config FILE``: run one process of the stack in the foreground.
 
-Each service is an entry ``"module:function"``; the function takes the config file's path and returns an exit
-status. Modules are imported only when their service is started (the servo must not pay for the robot's
-pybullet import, and vice versa).
+Every process module has the same entry shape: ``Config`` (its config dataclass, built by the core's one loader
+through ``Config.from_dict``) and ``run(config) -> exit status``. Modules are imported only when their service
+is started (the servo must not pay for the robot's pybullet import, and vice versa).
 """
 from __future__ import annotations
 
-import importlib
 import json
 import sys
 from pathlib import Path
 
-SERVICES: dict[str, str] = {
-    "robot": "hil_sim.robot_process:main",
-    "servo": "services.servo.service:main",
-    "high-level": "services.highlevel.service:main",
-    "router": "ballplate.router:main",
-}
+from ballplate.processes import PROCESS_MODULES as SERVICES, process_module
 
 
 def register(sub) -> None:
@@ -40,16 +34,17 @@ def run(args) -> int:
         raise UserError(f"{path}: not a JSON file ({exc})") from None
     if not isinstance(data, dict):
         raise UserError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    module, _, func = SERVICES[args.name].partition(":")
     try:
-        entry = getattr(importlib.import_module(module), func)
+        module = process_module(args.name)
+        config_class, entry = module.Config, module.run
     except (ModuleNotFoundError, AttributeError) as exc:
         raise UserError(f"service {args.name!r} is not available ({exc})") from None
     from ballplate_common.config import ConfigError   # every service's (ScenarioError is one too)
 
     try:
-        return int(entry(str(path)) or 0)
-    except (ConfigError, json.JSONDecodeError) as exc:   # a bad config (unknown key, value out of range): one line
+        # a bad config (unknown key, value out of range, or one the service finds unusable on start): one line
+        return int(entry(config_class.from_dict(data)) or 0)
+    except ConfigError as exc:
         raise UserError(f"{path}: {exc}") from None
     except ConnectionError as exc:   # no router at the configured endpoint after the bounded wait: one line
         print(f"ballplate service {args.name}: {exc}", file=sys.stderr)

@@ -36,7 +36,8 @@ def run(args) -> int:
     from ballplate.cli import UserError
     from hil_sim.driver import ConfigError
     from hil_sim.ground_truth import read_ground_truth
-    from hil_sim.robot_process import RobotProcessConfig, run_local
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.robot_process import run_local
 
     roll, pitch = _pair(args.hold_tilt, "--hold-tilt")
     bx, by = _pair(args.ball_start, "--ball-start")

@@ -28,7 +28,8 @@ from ballplate_common.kinematics import rotation_exp, rotation_log
 from ballplate_common.models.torque import TorqueModel
 from ballplate_common.plate import roll_pitch
 from ballplate_common.station import StationConfig
-from hil_sim.driver import FloatArray, JointStateSample, SimulatedDriver
+from hil_sim.driver import FloatArray, JointStateSample
+from hil_sim.simulated import SimulatedDriver
 
 from .config import KinematicDriverConfig
 

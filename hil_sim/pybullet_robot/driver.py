@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from ballplate_common.station import StationConfig
-from hil_sim.driver import FloatArray, JointStateSample, SimulatedDriver
+from hil_sim.driver import FloatArray, JointStateSample
+from hil_sim.simulated import SimulatedDriver
 
 from .config import PybulletDriverConfig
 

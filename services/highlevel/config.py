@@ -7,29 +7,29 @@ Unknown keys are rejected with their name.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 
 from ballplate_runtime.bus import BusConfig, bus_from_dict
-from ballplate_common.config import ConfigError, config_from_dict, positive
+from ballplate_common.config import ClockKind, ConfigError, config_from_dict, positive
+from ballplate_common.control import PAPER_PID_GAINS, TRACKING_GAINS
 from ballplate_common.params import BallPlateParams
+from ballplate_common.rotations import rotation_from_row_major
 from ballplate_common.station import StationConfig
 
 IDENTITY9: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
-DEFAULT_GAINS: dict[str, dict[str, float]] = {
-    "ipbc": {"kp": 1.9, "kd": 0.6, "ki": 0.6, "kdi": 0.1},   # paper Sec. VI-B (tracking tests)
-    "pid": {"kp": 5.4, "kd": 1.8, "ki": 1.7},                 # paper Sec. VI-A
-}
+# the paper's gains, from the core (the one definition): IPBC of Sec. VI-B (tracking tests), PID of Sec. VI-A
+DEFAULT_GAINS: dict[str, dict[str, float]] = {"ipbc": asdict(TRACKING_GAINS), "pid": asdict(PAPER_PID_GAINS)}
 
 
 def _rotation(vals: tuple[float, ...], name: str) -> np.ndarray:
-    R = np.asarray(vals, float).reshape(3, 3)
-    if not np.all(np.isfinite(R)) or np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6:
-        raise ConfigError(f"{name} is not a rotation matrix (nine numbers, row-major)")
-    return R
+    try:
+        return rotation_from_row_major(vals, name)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class HighLevelConfig:
     """Times in s (simulated in lockstep), lengths in m, angles in rad."""
 
     name: str = "high-level"
-    clock: Literal["lockstep", "realtime"] = "lockstep"
+    clock: ClockKind = "lockstep"
     run_dir: str = ""                     # plan.json, estimates.csv, checkpoint.json ("" : write nothing)
     seed: int = 0                         # accepted from the launcher; the high level draws no random numbers
     # ---- scenario
@@ -96,7 +96,7 @@ class HighLevelConfig:
     resume_max_gap: float = 60.0          # s between the checkpoint and our first frame, at most, to resume
     timing_log: str = ""                  # bench: at exit, write per-frame times (time.monotonic) to this JSON
                                           # file: image stamp, frame start, setpoint published, its seq ("": off)
-    stats_file: str = ""                  # at exit, write rejection counters here (ballplate.faults; "": off)
+    stats_file: str = ""                  # at exit, write rejection counters here (ballplate_runtime.stats; "": off)
     max_stamp_lead: float = 0.5           # s: images and joint states stamped further ahead of the clock
                                           # (lockstep: the tick; realtime: the monotonic clock) are rejected
     # ---- standalone (a container without the launcher): the service itself ends the run

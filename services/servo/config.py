@@ -7,14 +7,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 from ballplate_runtime.bus import BusConfig, bus_from_dict  # noqa: F401  (re-exported: bus_from_dict)
-from ballplate_common.config import ConfigError, config_from_dict, positive  # noqa: F401  (re-exported)
+from ballplate_common.config import ClockKind, ConfigError, config_from_dict, positive  # noqa: F401  (re-exported)
 from ballplate_common.params import BallPlateParams
 from ballplate_common.station import StationConfig
 
-Clock = Literal["lockstep", "realtime"]
+Clock = ClockKind
 
 
 def dataclass_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
@@ -50,7 +50,7 @@ class ServoConfig:
     status_every: int = 1                  # publish SERVO_STATUS every N ticks
     timing_log: str = ""                   # bench: at exit, write tick and setpoint-arrival times
                                            # (time.monotonic) to this JSON file ("": off)
-    stats_file: str = ""                   # at exit, write rejection counters here (ballplate.faults; "": off)
+    stats_file: str = ""                   # at exit, write rejection counters here (ballplate_runtime.stats; "": off)
     realtime_priority: int = 0             # realtime: the loop under SCHED_FIFO at this priority (1-99; 0: off)
     cpu_affinity: tuple[int, ...] | None = None   # realtime: pin the process to these CPUs (None: off)
     station: StationConfig = field(default_factory=StationConfig)

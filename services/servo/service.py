@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ballplate_runtime.bus import ROUTER, Node, service_node
+from ballplate_runtime.timing_log import TimingLog
 from ballplate_runtime.lockstep import LockstepParticipant
 from ballplate_runtime.status import LatchedStatus
 from ballplate_runtime.realtime import apply_scheduling, end_gc, gc_step, pace_gc
@@ -349,7 +350,7 @@ class ServoService:
         self.router_lost: list[float] = []   # time.time() whenever the session lost its router (stats)
         self.commanding = True               # False while the router is gone: nothing to command through
         # bench (config.timing_log): tick times and setpoint arrivals (seq, stamp, arrival), time.monotonic()
-        self.timing: dict[str, list] | None = {"ticks": [], "setpoints": []} if config.timing_log else None
+        self.timing = TimingLog(config.timing_log, config.clock, ("ticks", "setpoints"))   # inert unless set
 
     @property
     def rejected_outside_core(self) -> int:
@@ -371,8 +372,7 @@ class ServoService:
     def handle(self, ev: Any) -> None:
         if ev.key_name == keys.PLATE_SETPOINT.name:
             available = ev.msg.stamp if self.cfg.clock == "lockstep" else time.monotonic()
-            if self.timing is not None:
-                self.timing["setpoints"].append((ev.msg.seq, ev.msg.stamp, time.monotonic()))
+            self.timing.add("setpoints", ev.msg.seq, ev.msg.stamp, time.monotonic())
             self.core.offer_setpoint(ev.msg, available)
         elif ev.key_name == keys.JOINT_STATE.name:
             self.core.on_joint_state(ev.msg, self.core.now if self.cfg.clock == "lockstep" else time.monotonic())
@@ -401,8 +401,8 @@ class ServoService:
     def tick(self, now: float) -> None:
         if not self.commanding:
             return
-        if self.timing is not None:
-            self.timing["ticks"].append(now if self.cfg.clock == "realtime" else time.monotonic())
+        if self.timing.enabled:
+            self.timing.add("ticks", now if self.cfg.clock == "realtime" else time.monotonic())
         cmd = self.core.step(now)
         if cmd is not None:
             self.cmd_pub.put(cmd)
@@ -449,8 +449,7 @@ def run(config: ServoConfig) -> int:
         finally:
             end_gc()
         service.lifecycle("finalized")
-        if service.timing is not None:
-            Path(config.timing_log).write_text(json.dumps({"clock": config.clock, **service.timing}))
+        service.timing.write()
         c = service.core
         log.info("servo stopping: %d ticks, %d rejected (+%d at the bus), %d clamped, %d joint-limited, "
                  "%d IK failures, %d watchdog trips, %d stalls", service.ticks, c.rejected,
@@ -470,6 +469,9 @@ def run(config: ServoConfig) -> int:
     return 0
 
 
+Config = ServoConfig   # the entry shape of every process (ballplate service): Config.from_dict, then run
+
+
 def main(config_path: str | Path) -> int:
-    """Entry point for ``ballplate service servo --config FILE``."""
-    return run(ServoConfig.from_dict(json.loads(Path(config_path).read_text())))
+    """``ballplate service servo --config FILE`` without the CLI: load the JSON config, run."""
+    return run(Config.from_dict(json.loads(Path(config_path).read_text())))

@@ -8,7 +8,7 @@ backpressure to the sender when a receiver stops reading). Half-closes (EOF) are
 
 Command line::
 
-    python -m ballplate.delay_proxy --listen 127.0.0.1:7447 --target 10.201.4.1:7447 --delay-ms 10
+    python -m ballplate.lab.delay_proxy --listen 127.0.0.1:7447 --target 10.201.4.1:7447 --delay-ms 10
 
 prints one line ``delay_proxy: listening on HOST:PORT -> HOST:PORT (delay X ms)`` on stdout when it is
 ready (``--listen HOST:0`` picks a free port and prints it), and exits 0 on SIGTERM/SIGINT. Endpoints may
@@ -34,7 +34,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
-log = logging.getLogger("ballplate.delay_proxy")
+log = logging.getLogger("ballplate.lab.delay_proxy")
 
 CHUNK = 256 * 1024
 DEFAULT_MAX_BUFFER = 32 * 1024 * 1024
@@ -287,7 +287,7 @@ class DelayProxy:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ballplate.delay_proxy", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m ballplate.lab.delay_proxy", description=__doc__.split("\n\n")[0])
     ap.add_argument("--listen", required=True, help="HOST:PORT (or tcp/HOST:PORT) to accept on; port 0 = any")
     ap.add_argument("--target", required=True, help="HOST:PORT (or tcp/HOST:PORT) to forward to")
     ap.add_argument("--delay-ms", type=float, default=10.0, help="one-way delay added in each direction")
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="bytes in flight per direction before the sender is paused")
     ap.add_argument("--log", default="INFO")
     args = ap.parse_args(argv)
-    from ballplate_runtime.bus import LOG_DATEFMT, log_format
+    from ballplate_runtime.logs import LOG_DATEFMT, log_format
 
     logging.basicConfig(level=args.log.upper(), stream=sys.stderr, format=log_format("delay-proxy"),
                         datefmt=LOG_DATEFMT)

@@ -1,10 +1,10 @@
 """A scenario with every process of the stack on its own "host" (network namespace), with optional packet loss on
 one link and added delay on another (issue #6).
 
-Wiring (:mod:`ballplate.netns`)::
+Wiring (:mod:`ballplate.lab.netns`)::
 
     host namespace: run()  -- Topology, nft loss/counter rules, delay proxy, reads the counters at the end
-      router ns:  python -m ballplate.netns_run inner SPEC   (the ordinary Launcher: Zenoh router listening on
+      router ns:  python -m ballplate.lab.netns_run inner SPEC   (the ordinary Launcher: Zenoh router listening on
                   tcp/0.0.0.0:PORT, its own bus node: progress, end detection, optional recorder, report.json)
         robot ns:     ip netns exec ... env BALLPLATE_ZENOH_CONNECT=tcp/10.201.1.1:PORT  python ... service robot
         servo ns:     ip netns exec ... env BALLPLATE_ZENOH_CONNECT=tcp/10.201.2.1:PORT  python ... service servo
@@ -26,8 +26,8 @@ counts, the robot's frame count, and the wall times.
 
 Command line (root)::
 
-    python -m ballplate.netns_run --scenario paper-test-1 --driver pybullet --loss 2 --out /tmp/t1-loss
-    python -m ballplate.netns_run --delay-ms 10 --out /tmp/t1-delay
+    python -m ballplate.lab.netns_run --scenario paper-test-1 --driver pybullet --loss 2 --out /tmp/t1-loss
+    python -m ballplate.lab.netns_run --delay-ms 10 --out /tmp/t1-delay
 """
 from __future__ import annotations
 
@@ -43,9 +43,9 @@ from pathlib import Path
 from typing import Any
 
 from . import netns
-from .scenarios import RunConfig
+from ..scenarios import RunConfig
 
-log = logging.getLogger("ballplate.netns_run")
+log = logging.getLogger("ballplate.lab.netns_run")
 
 HOSTS: dict[str, str] = {"robot": "robot", "servo": "servo", "high-level": "highlevel"}   # child -> namespace
 NAMES = ["router", *HOSTS.values()]
@@ -58,7 +58,7 @@ _PROXY_STOP_RE = re.compile(r"stopped: (\d+) connections, (\d+) B up, (\d+) B do
 # ------------------------------------------------------------------------------------------- inside the router ns
 def _inner(spec_path: str) -> int:
     """The launcher, in the router's namespace: children get their namespace prefixes."""
-    from .launcher import Launcher, summary_lines
+    from ..launcher import Launcher, summary_lines
 
     spec = json.loads(Path(spec_path).read_text())
     prefixes: dict[str, list[str]] = spec["prefix"]
@@ -120,9 +120,9 @@ def run(cfg: RunConfig, *, loss: float | None = None, loss_link: str = "robot", 
     "run_dir"}``. ``loss``: percent dropped of the TCP traffic from ``loss_link`` arriving at the router (its
     Zenoh connection, ``dport=port``); ``delay_ms``: one-way delay added (each direction) between
     ``delay_host`` and the router by a proxy in ``delay_host``'s namespace. Needs root (see
-    :func:`ballplate.netns.unavailable_reason`). ``timeout``: wall s before the run is stopped (SIGTERM: the
+    :func:`ballplate.lab.netns.unavailable_reason`). ``timeout``: wall s before the run is stopped (SIGTERM: the
     launcher still completes its records)."""
-    from .launcher import default_run_dir
+    from ..launcher import default_run_dir
     from .netns import Topology
 
     run_dir = Path(cfg.out_dir) if cfg.out_dir else default_run_dir(cfg.scenario)
@@ -158,7 +158,7 @@ def run(cfg: RunConfig, *, loss: float | None = None, loss_link: str = "robot", 
         log.info("netns run %s: topology %s, loss %s, delay %s", run_dir, topo.prefix, loss, delay_ms)
         t_run = time.monotonic()
         # plain `ip netns exec` (no private /dev/shm): the children's prefixes bind-mount host /dev/shm dirs
-        argv = ["ip", "netns", "exec", topo.ns("router"), sys.executable, "-m", "ballplate.netns_run", "inner",
+        argv = ["ip", "netns", "exec", topo.ns("router"), sys.executable, "-m", "ballplate.lab.netns_run", "inner",
                 str(spec_path)]
         env = dict(os.environ, PYTHONUNBUFFERED="1", PATH=netns.system_path())
         with (run_dir / "logs" / "netns_launcher.log").open("ab") as out:
@@ -233,13 +233,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["inner"]:
         if len(argv) != 2:
-            sys.stderr.write("usage: python -m ballplate.netns_run inner SPEC.json\n")
+            sys.stderr.write("usage: python -m ballplate.lab.netns_run inner SPEC.json\n")
             return 2
         return _inner(argv[1])
-    from .cli import OneLineParser, UserError, join_negative_values
-    from .commands.run import add_stack_arguments, config_from_args
+    from ..cli import OneLineParser, UserError, join_negative_values
+    from ..commands.run import add_stack_arguments, config_from_args
 
-    ap = OneLineParser(prog="python -m ballplate.netns_run",
+    ap = OneLineParser(prog="python -m ballplate.lab.netns_run",
                        description="Run a scenario with the router, robot, servo and high level each in its own "
                                    "network namespace, optionally with packet loss and delay (needs root).")
     add_stack_arguments(ap)
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         sys.stderr.write(f"netns_run: {exc}\n")
         return 2
-    from ballplate_runtime.bus import LOG_DATEFMT, log_format, log_level
+    from ballplate_runtime.logs import LOG_DATEFMT, log_format, log_level
 
     logging.basicConfig(level=log_level(), format=log_format("netns-run"), datefmt=LOG_DATEFMT)
     res = run(cfg, loss=args.loss, loss_link=args.loss_link, delay_ms=args.delay_ms, delay_host=args.delay_host,

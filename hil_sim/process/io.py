@@ -1,0 +1,155 @@
+"""The loop's I/O seam: what :class:`~hil_sim.process.loop.RobotLoop` publishes (lifecycle, calibration, joint
+state, images, ground truth), the clock it ticks, the commands it applies and whether the bus is there.
+:class:`LoopIO` is the seam without a bus (``ballplate sim``, tests); :class:`ZenohIO` is the bus side."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+from ballplate_common import messages as msgs
+from hil_sim.process.config import RobotProcessConfig
+
+log = logging.getLogger("ballplate.robot")
+
+
+class LoopIO:
+    """Where the loop's outputs go and its commands come from. The base class is the Zenoh-free one."""
+
+    def lifecycle(self, driver_msg: msgs.LifecycleState | None, node_msg: msgs.LifecycleState) -> None:
+        pass
+
+    def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
+        pass
+
+    def joint_state(self, msg: msgs.JointState) -> None:
+        pass
+
+    def images(self, msg: msgs.StereoImagePair) -> None:
+        pass
+
+    def ground_truth(self, msg: msgs.GroundTruth) -> None:
+        pass
+
+    def start(self) -> None:
+        """Called once before the first period (lockstep: wait for the required participants)."""
+
+    def tick(self, seq: int, t: float, period: float) -> None:
+        """The clock: between publishing t_k's state and applying commands (lockstep: tick + acks)."""
+
+    def latest_command(self) -> msgs.JointCommand | None:
+        return None
+
+    def bus_fault(self) -> str | None:
+        """Why the controllers cannot reach this process now (the router lost; lockstep: no participant
+        left), or None. While it is not None the loop is in its safe state (see RobotLoop)."""
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+class ZenohIO(LoopIO):
+    """The bus side: typed publishers on the keys of ballplate_common.keys, the lockstep master, commands."""
+
+    def __init__(self, config: RobotProcessConfig, node: Any, stop: threading.Event | None = None):
+        from ballplate_common import keys
+
+        self.cfg, self.node = config, node
+        self._stop = stop or threading.Event()
+        self.keys = keys
+        block = config.clock == "lockstep"   # lockstep never drops; realtime drops stale images under congestion
+        self._js = node.publisher(keys.JOINT_STATE)
+        self._img = node.publisher(keys.STEREO_IMAGES, block=block)
+        self._cal = node.publisher(keys.STEREO_CALIBRATION)
+        self._rl = node.publisher(keys.ROBOT_LIFECYCLE)
+        self._nl = node.publisher(keys.NODE_LIFECYCLE, node=config.name)
+        self._gt = node.publisher(keys.GROUND_TRUTH)
+        self._calibration: msgs.StereoCalibrationMsg | None = None
+        node.serve(keys.STEREO_CALIBRATION, lambda: self._calibration)
+        from ballplate_runtime.status import LatchedStatus
+
+        self.latched = LatchedStatus(node, config.name, config.clock)   # `ballplate status`; counters: run()
+        self._cmd_lock = threading.Lock()
+        self._latest: msgs.JointCommand | None = None
+        node.subscribe(keys.JOINT_COMMAND, self._on_command)
+        self.master = None
+        self._had_participants = False
+        if config.clock == "lockstep":
+            from ballplate_runtime.lockstep import LockstepMaster
+
+            self.master = LockstepMaster(node, stall_timeout=config.stall_timeout, stop=stop,
+                                         join_timeout=config.join_timeout, abort=lambda: not node.router_ok)
+
+    def _on_command(self, ev: Any) -> None:   # Zenoh thread
+        with self._cmd_lock:
+            self._latest = ev.msg
+
+    def bus_fault(self) -> str | None:
+        if not self.node.router_ok:
+            return f"Zenoh router lost ({', '.join(self.node.bus.connect)})"
+        if self.master is not None:
+            live = self.master.participants
+            if live:
+                self._had_participants = True
+            if self._had_participants and not live:
+                return "no lockstep participant left"
+            missing = set(self.cfg.required_participants) - live
+            if self._had_participants and missing and self.node.router_losses:
+                # after a router loss: until every required participant is back (their tokens return with the
+                # router); a participant lost otherwise is dropped and the clock goes on without it
+                return f"waiting for {', '.join(sorted(missing))} after the router came back"
+        return None
+
+    def lifecycle(self, driver_msg: msgs.LifecycleState | None, node_msg: msgs.LifecycleState) -> None:
+        self.latched.set(node_msg.state, node_msg.detail, node_msg.stamp)
+        if driver_msg is not None:
+            self._rl.put(driver_msg)
+        self._nl.put(node_msg)
+
+    def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
+        self._calibration = msg
+        self._cal.put(msg)
+
+    def joint_state(self, msg: msgs.JointState) -> None:
+        self._js.put(msg)
+
+    def images(self, msg: msgs.StereoImagePair) -> None:
+        self._img.put(msg)
+
+    def ground_truth(self, msg: msgs.GroundTruth) -> None:
+        self._gt.put(msg)
+
+    def start(self) -> None:
+        if self.master is not None and self.cfg.required_participants:
+            log.info("waiting up to %.0f s for lockstep participants: %s", self.cfg.participant_timeout,
+                     ", ".join(self.cfg.required_participants))
+            self.master.wait_for(list(self.cfg.required_participants), self.cfg.participant_timeout)
+        elif self.master is None and self.cfg.start_after:
+            self._wait_alive(set(self.cfg.start_after), self.cfg.participant_timeout)
+
+    def _wait_alive(self, nodes: set[str], timeout: float) -> None:
+        """Realtime: block until every node in ``nodes`` holds its liveliness token; TimeoutError naming the
+        missing ones after ``timeout`` wall s (or at once if stopped)."""
+        log.info("realtime: starting the clock once %s are up (at most %.0f s)", ", ".join(sorted(nodes)), timeout)
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = nodes - self.node.alive_nodes(timeout=0.5)
+            if not missing:
+                return
+            if self._stop.is_set():
+                raise TimeoutError("stopped while waiting for the stack to come up")
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"nodes did not come up within {timeout:.0f} s: {', '.join(sorted(missing))}")
+            self._stop.wait(0.1)
+
+    def tick(self, seq: int, t: float, period: float) -> None:
+        if self.master is not None:
+            self.master.tick(seq, t, period)
+
+    def latest_command(self) -> msgs.JointCommand | None:
+        """The newest command (one per period is applied; older ones are superseded, as on a real servo bus)."""
+        with self._cmd_lock:
+            cmd, self._latest = self._latest, None
+        return cmd
