@@ -4,7 +4,7 @@
 data (``ballplate/deploy_templates/``: the repository's ``deploy/`` files, kept identical by a test):
 
     DIR/docker-compose.yml, DIR/router.json5, DIR/secure/docker-compose.secure.yml   the compose files
-    DIR/run/config/{router,robot,servo,high-level}.json, DIR/run/run.json           the process configs
+    DIR/run/config/{router,robot,servo,high-level,recorder}.json, DIR/run/run.json  the process configs
     DIR/secure/generated/ (--secure)     router.json5 (mutual TLS + access control), the CA and one
                                          certificate + key per identity (``ballplate secure init``, 0600)
     DIR/.env                             COMPOSE_FILE, BALLPLATE_RUN_DIR, ... (compose reads it by itself)
@@ -27,7 +27,7 @@ from typing import Any
 
 CONTAINER_RUN_DIR = "/run-dir"
 CONTAINER_ROUTER_CONFIG = "/etc/ballplate/router.json5"
-PROCESSES = ("router", "robot", "servo", "high-level")
+PROCESSES = ("router", "robot", "servo", "high-level", "recorder")
 CONTAINER_UID = 10001            # the image's user (deploy/Dockerfile): it writes the run directory
 
 #: package template -> where it goes in DIR (the layout of the repository's deploy/ directory)
@@ -53,11 +53,12 @@ def container_configs(cfg, secure: bool = False) -> dict[str, dict[str, Any]]:
     out = {"router": {"listen": [f"{'tls' if secure else 'tcp'}/0.0.0.0:7447"], "zenoh_config": CONTAINER_ROUTER_CONFIG}}
     out.update(cfg.process_configs(CONTAINER_RUN_DIR))
     out["high-level"] = {**out["high-level"], "exit_when_done": True, "max_duration": float(cfg.duration)}
+    out["recorder"] = {"run_dir": CONTAINER_RUN_DIR, "clock": cfg.clock}   # bus.mcap (no launcher here)
     return out
 
 
 def write_configs(run_dir: str | Path, cfg, secure: bool = False) -> dict[str, Path]:
-    """Write the four configs and run.json into ``run_dir``; returns {process: file}."""
+    """Write the process configs and run.json into ``run_dir``; returns {process: file}."""
     run_dir = Path(run_dir).resolve()
     (run_dir / "config").mkdir(parents=True, exist_ok=True)
     cfg = cfg.with_(out_dir=str(run_dir))

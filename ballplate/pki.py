@@ -7,7 +7,7 @@ signed by the stack's CA, whose common name is the identity the router's access 
 Layout of the directory (every file 0600, the directory 0700)::
 
     ca.pem  ca.key                  the CA (ca.key signs; it is needed only to add an identity later)
-    <name>.pem  <name>.key          one per identity: router, robot, servo, high-level, launcher, faults
+    <name>.pem  <name>.key          one per identity: router, robot, servo, high-level, launcher, faults, recorder
 
 Keys are ECDSA P-256 (a fast handshake); certificates carry serverAuth and clientAuth, the router's its
 host names (``localhost``, ``router``, the compose service name, 127.0.0.1 and any given) as SANs, which

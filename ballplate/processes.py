@@ -15,6 +15,7 @@ PROCESS_MODULES: dict[str, str] = {
     "servo": "services.servo.service",
     "high-level": "services.highlevel.service",
     "router": "ballplate.router",
+    "recorder": "ballplate.bus_record_service",   # bus.mcap where no launcher records it (compose)
 }
 
 

@@ -48,6 +48,7 @@ DEFAULT_IDENTITIES: dict[str, tuple[str, ...]] = {
     "high-level": ("high-level", "participant"),
     "launcher": (),          # recorder / monitor: reads the bus, publishes only its own lifecycle/alive
     "faults": ("participant",),   # the fault injector: registers with the clock and acks, nothing else
+    "recorder": (),          # bus.mcap across containers (ballplate.bus_record_service): reads, never writes
 }
 
 #: identities that hold only their listed roles, not ``any`` (no alive token, lifecycle or status of their own)
@@ -64,6 +65,7 @@ CONSUMES: dict[str, tuple[str, ...]] = {
     # the launcher records the whole bus (bus.mcap, ballplate.bus_record) besides its monitor and recorder
     "launcher": tuple(k.name for k in K.ALL_KEYS),
     "faults": ("clock_tick", "clock_participant"),
+    "recorder": tuple(k.name for k in K.ALL_KEYS),
 }
 
 #: message kinds every authenticated identity may send towards the router anywhere in the namespace

@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import queue
-import signal
 import threading
 import time
 from collections import Counter
@@ -28,6 +27,7 @@ from ballplate_common import keys
 from ballplate_common import messages as msgs
 from ballplate_common.config import ConfigError  # noqa: F401  (a bad bus section; re-exported)
 from ballplate_runtime import logs
+from ballplate_runtime.signals import stop_on_signals  # noqa: F401  (service_node's; re-exported)
 
 log = logging.getLogger("ballplate_runtime.bus")
 
@@ -438,19 +438,6 @@ class Node(NodeBase):
             if reply.ok is not None:
                 out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return out
-
-
-def stop_on_signals() -> threading.Event:
-    """SIGINT/SIGTERM set the returned event (as PID 1 in a container, Python ignores SIGTERM otherwise)."""
-    stop = threading.Event()
-
-    def handler(signum: int, _frame: Any) -> None:
-        logging.getLogger("ballplate").info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
 
 
 @contextlib.contextmanager

@@ -2,10 +2,10 @@
 """A scenario across containers: the process configs before the run, report.json after it (on the host).
 
     container_run.py configs RUN_DIR [--scenario paper-test-1] [--driver pybullet] [--controller ipbc]
-                                     [--planner paper] [--seed 0] [--duration S]
+                                     [--planner paper] [--seed 0] [--duration S] [--ball plain|marked]
     container_run.py report RUN_DIR [--compose-exit N]
 
-``configs`` writes ``RUN_DIR/config/{router,robot,servo,high-level}.json`` with the paths the containers see
+``configs`` writes ``RUN_DIR/config/{router,robot,servo,high-level,recorder}.json`` with the paths the containers see
 (the run directory is mounted at ``/run-dir``, the router's Zenoh configuration at
 ``/etc/ballplate/router.json5``) and ``RUN_DIR/run.json`` (the :class:`~ballplate.scenarios.RunConfig`,
 as ``ballplate run`` writes it). The configs come from ``RunConfig.process_configs``, as for a local run;
@@ -95,6 +95,11 @@ def make_report(run_dir: str | Path, compose_exit: int | None = None) -> tuple[i
         if others:
             bits.append("non-zero: " + ", ".join(f"{n} {c}" for n, c in others.items()))
         reason = "; ".join(bits)
+    # done is what the high level believed: the run succeeded only if the TRUE final errors (ground truth) are
+    # within the tolerances, as a launcher run is judged (ballplate.report.judge)
+    metrics = report.compute_metrics(run_dir, cfg, t_done)
+    if status == "completed":
+        status, reason = report.judge(metrics, cfg, "done", reason, acquired=True, hl_phase="done")
     figs: list[Path] = []
     events: list[dict[str, Any]] = []
     try:
@@ -102,10 +107,13 @@ def make_report(run_dir: str | Path, compose_exit: int | None = None) -> tuple[i
     except Exception as exc:   # a convenience: the records and metrics stand without them
         events.append({"t": None, "kind": "figures_failed", "detail": str(exc)})
     sc = SCENARIOS.get(cfg["scenario"])
+    rec_file = run_dir / "bus_record.json"     # the recorder service's counts (bus.mcap)
     extra = {"deployment": "containers (deploy/docker-compose.yml)", "container_timings": timings,
-             "figures": [f.name for f in figs]}
+             "figures": [f.name for f in figs],
+             "bus_recording": json.loads(rec_file.read_text()) if rec_file.exists() else None}
     rep = report.write_report(run_dir, cfg, status=status, end_reason=reason, end_time=t_done, events=events,
-                              processes=procs, extra=extra, paper=(sc.paper or None) if sc else None)
+                              processes=procs, extra=extra, paper=(sc.paper or None) if sc else None,
+                              metrics=metrics)
     code = 0 if status == "completed" else 1
     lines = summary_lines(RunResult(run_dir, code, status, reason, rep, figs))
     return code, rep, lines
@@ -120,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--driver", default="pybullet")
     c.add_argument("--controller", default="ipbc")
     c.add_argument("--planner", default=None)
+    c.add_argument("--ball", default="plain", help="plain (odometry only) or marked (its orientation is seen)")
     c.add_argument("--clock", default="lockstep")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--secure", action="store_true", help="the router listens on tls/ (mutual TLS) only")
@@ -133,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             cfg = RunConfig.build(a.scenario, controller=a.controller, planner=a.planner, driver=a.driver,
-                                  clock=a.clock, seed=a.seed, duration=a.duration)
+                                  clock=a.clock, seed=a.seed, duration=a.duration, ball=a.ball)
             files = write_configs(a.run_dir, cfg, secure=a.secure)
         except (ScenarioError, ValueError) as exc:
             print(f"container_run.py: {exc}", file=sys.stderr)

@@ -2,7 +2,7 @@
 # Run the compose stack for real under podman + runc, on a machine without Docker or a registry.
 #
 #   deploy/podman-run.sh [--smoke] [--secure] [--run-dir DIR] [--scenario S] [--driver D] [--seed N]
-#                        [--duration S] [--exit-from SERVICE] [--kill-router S] [--keep-images]
+#                        [--duration S] [--ball B] [--exit-from SERVICE] [--kill-router S] [--keep-images]
 #
 #   --smoke        container plumbing only: the real image, network, DNS, healthcheck, volumes, SIGTERM and
 #                  exit-code path, with tiny bus probes instead of the services (router = ballplate_runtime.bus
@@ -10,10 +10,10 @@
 #                  level counts both and ends the run). Needs no process configs.
 #   (default)      the real stack: `ballplate service <name> --config /config/<name>.json`, to the high
 #                  level's done (it exits 0 then, 1 when stopped earlier or at the duration cap). DIR/config/
-#                  holds router.json, robot.json, servo.json, high-level.json: written by
+#                  holds router.json, robot.json, servo.json, high-level.json, recorder.json: written by
 #                  deploy/container_run.py (scenario paper-test-1 by default) unless already there; after the
 #                  run, container_run.py report computes DIR/report.json (ballplate.report) on the host.
-#   --scenario S, --driver D, --seed N, --duration S (cap on simulated time)
+#   --scenario S, --driver D, --seed N, --duration S (cap on simulated time), --ball plain|marked
 #                  (re)write the configs for this run (container_run.py configs).
 #   --secure       add deploy/secure/docker-compose.secure.yml: generated credentials + access control.
 #                  With --smoke the high level also plays rogue (joint commands) and the check demands
@@ -51,7 +51,7 @@ while [ $# -gt 0 ]; do
     --run-dir) RUN_DIR="$2"; shift ;;
     --exit-from) EXIT_FROM="$2"; shift ;;
     --kill-router) KILL_ROUTER="$2"; shift ;;
-    --scenario|--driver|--seed|--duration) CONFIG_ARGS+=("$1" "$2"); shift ;;
+    --scenario|--driver|--seed|--duration|--ball) CONFIG_ARGS+=("$1" "$2"); shift ;;
     -h|--help) sed -n '2,38p' "$0"; exit 0 ;;
     *) echo "podman-run.sh: unknown argument $1" >&2; exit 2 ;;
   esac
@@ -217,9 +217,11 @@ services:
       SMOKE_ROGUE: "${SMOKE_ROGUE:-$SECURE}"
 EOF
   COMPOSE_ARGS+=(-f "$RUN_DIR/config/smoke.compose.yml")
+  # the recorder is the real one: it records the probes' traffic (bus.mcap)
+  echo '{"run_dir": "/run-dir"}' > "$RUN_DIR/config/recorder.json"
 else
   missing=0
-  for n in router robot servo high-level; do [ -f "$RUN_DIR/config/$n.json" ] || missing=1; done
+  for n in router robot servo high-level recorder; do [ -f "$RUN_DIR/config/$n.json" ] || missing=1; done
   if [ "$missing" = 1 ] || [ "${#CONFIG_ARGS[@]}" -gt 0 ]; then
     "$PY" "$HERE/container_run.py" configs "$RUN_DIR" "${CONFIG_ARGS[@]}" >&2
   fi
@@ -319,7 +321,7 @@ else
 fi
 if [ -n "$HC_PID" ]; then kill "$HC_PID" 2>/dev/null; wait "$HC_PID" 2>/dev/null || true; HC_PID=""; fi
 if [ -n "$KILL_PID" ]; then kill "$KILL_PID" 2>/dev/null || true; wait "$KILL_PID" 2>/dev/null || true; fi
-for s in router robot servo high-level; do
+for s in router robot servo high-level recorder; do
   "$COMPOSE" "${COMPOSE_ARGS[@]}" logs --no-color --no-log-prefix "$s" >"$RUN_DIR/logs/$s.log" 2>&1 || true
 done
 # exit codes from podman itself (compose's ps reports 0 for a container podman still has as "stopped")

@@ -7,8 +7,8 @@ service-name DNS, healthcheck, volumes, SIGTERM and exit-code path, without the 
 
 router: ``ballplate_runtime.bus.open_router`` with /etc/ballplate/router.json5 (the secured one with --secure).
 robot: publishes ClockTick every 10 ms, records the joint commands it receives. servo: answers each tick
-with a JointCommand and a ClockAck. high-level: counts ticks and the servo's acks, ends the run after
-``SMOKE_TICKS`` of each (exit 0; 1 on timeout); with ``SMOKE_ROGUE=1`` it also publishes joint commands
+with a JointCommand, a ClockAck and a ServoStatus. high-level: counts ticks and the servo's statuses (the
+keys the secured router forwards to it), ends the run after ``SMOKE_TICKS`` of each (exit 0; 1 on timeout); with ``SMOKE_ROGUE=1`` it also publishes joint commands
 (seq >= 100000), which the secured router must drop. Every process but the high level runs until
 SIGTERM (compose's stop) and then writes ``/run-dir/smoke-<name>.json``.
 """
@@ -73,13 +73,16 @@ def servo() -> int:
     node = Node("servo").open()
     cmd = node.publisher(keys.JOINT_COMMAND)
     ack = node.publisher(keys.CLOCK_ACK, node="servo")
-    n = 0
+    status = node.publisher(keys.SERVO_STATUS)   # what the high level hears of the servo (the secured router
+    n = 0                                         # forwards it no acks: clock_ack is not among its keys)
 
     def on_tick(ev) -> None:
         nonlocal n
         t = ev.msg
         cmd.put(m.JointCommand(stamp=t.stamp, seq=t.seq, position=[0.0] * 7, velocity=[0.0] * 7))
         ack.put(m.ClockAck(stamp=t.stamp, seq=t.seq, participant="servo", incarnation="smoke"))
+        status.put(m.ServoStatus(stamp=t.stamp, seq=t.seq, mode="tracking", watchdog_tripped=False,
+                                 plate_roll=0.0, plate_pitch=0.0, setpoint_age=0.0, rejected=0, clamped=0))
         n += 1
 
     node.subscribe(keys.CLOCK_TICK, on_tick)
@@ -99,7 +102,7 @@ def high_level() -> int:
     want = int(os.environ.get("SMOKE_TICKS", "50"))
     rogue = os.environ.get("SMOKE_ROGUE", "0") == "1"
     node = Node("high-level").open()
-    ticks, acks = [], []
+    ticks, statuses = [], []
     done = threading.Event()
     lock = threading.Lock()
 
@@ -110,21 +113,21 @@ def high_level() -> int:
             node.session.put(keys.JOINT_COMMAND.key(node.ns), m.encode(m.JointCommand(
                 stamp=ev.msg.stamp, seq=ROGUE_SEQ + ev.msg.seq, position=[1.0] * 7, velocity=[0.0] * 7)))
 
-    def on_ack(ev) -> None:
+    def on_status(ev) -> None:
         with lock:
-            acks.append(ev.msg.seq)
-            if len(ticks) >= want and len(acks) >= want:
+            statuses.append(ev.msg.seq)
+            if len(ticks) >= want and len(statuses) >= want:
                 done.set()
 
     node.subscribe(keys.CLOCK_TICK, on_tick)
-    node.subscribe(keys.CLOCK_ACK, on_ack, wildcard=True)
+    node.subscribe(keys.SERVO_STATUS, on_status)
     deadline = time.monotonic() + float(os.environ.get("SMOKE_TIMEOUT", "120"))
     while not done.wait(0.1) and not stop.is_set() and time.monotonic() < deadline:
         pass
     node.close()
     ok = done.is_set()
-    log.info("ticks %d, servo acks %d: %s", len(ticks), len(acks), "ok" if ok else "INCOMPLETE")
-    _write("high-level", {"ticks": len(ticks), "acks": len(acks), "ok": ok, "rogue": rogue})
+    log.info("ticks %d, servo statuses %d: %s", len(ticks), len(statuses), "ok" if ok else "INCOMPLETE")
+    _write("high-level", {"ticks": len(ticks), "servo_statuses": len(statuses), "ok": ok, "rogue": rogue})
     return 0 if ok else 1
 
 
@@ -152,7 +155,15 @@ def check(run_dir: str, secure: str) -> int:
             problems.append(f"robot received {len(rogue)} rogue joint commands through the secured router")
         print(f"smoke: robot published {res['robot']['ticks']} ticks, received {len(legit)} servo commands"
               f" and {len(rogue)} rogue ones; high level saw {res.get('high-level', {}).get('ticks')} ticks,"
-              f" {res.get('high-level', {}).get('acks')} acks")
+              f" {res.get('high-level', {}).get('servo_statuses')} servo statuses")
+    rec = d / "bus_record.json"     # the real recorder service ran beside the probes
+    if not rec.exists():
+        problems.append("the recorder wrote no bus_record.json (bus.mcap not finished)")
+    else:
+        ticks = json.loads(rec.read_text())["by_key"].get("clock_tick", 0)
+        if ticks < 10:
+            problems.append(f"bus.mcap holds only {ticks} clock ticks")
+        print(f"smoke: the recorder wrote {ticks} clock ticks to bus.mcap")
     codes = d / "logs" / "exit-codes.txt"
     if codes.exists():
         for line in codes.read_text().splitlines():

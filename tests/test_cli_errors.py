@@ -186,6 +186,8 @@ CASES: list[tuple[list[str], str]] = [
     (["service", "servo", "--config", "{servo_type}"], "max_tilt"),
     (["service", "high-level", "--config", "{highlevel_coast}"], "coast_limit"),
     (["service", "router", "--config", "{router_listen}"], "listen"),
+    (["service", "recorder", "--config", "{unknown_key}"], "unknown key"),
+    (["service", "recorder", "--config", "{list}"], "expected a JSON object"),
     # keys
     (["keys", "--bogus"], "unrecognized arguments"),
     (["keys", "--namespace"], "expected one argument"),

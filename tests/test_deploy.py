@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import re
 import shutil
@@ -20,10 +21,11 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 COMPOSE_FILE = DEPLOY / "docker-compose.yml"
 SECURE_FILE = DEPLOY / "secure" / "docker-compose.secure.yml"
-SERVICES = ("router", "robot", "servo", "high-level")
-# the router comes back unless stopped; servo and high level restart on failure (bounded); the robot process is
-# the one that decides what is safe for the arm, so nobody restarts it behind its back
-RESTART = {"router": "unless-stopped", "robot": "no", "servo": "on-failure:5", "high-level": "on-failure:5"}
+SERVICES = ("router", "robot", "servo", "high-level", "recorder")
+# the router comes back unless stopped; servo, high level and recorder restart on failure (bounded); the robot
+# process is the one that decides what is safe for the arm, so nobody restarts it behind its back
+RESTART = {"router": "unless-stopped", "robot": "no", "servo": "on-failure:5", "high-level": "on-failure:5",
+           "recorder": "on-failure:5"}
 
 
 def compose_binary() -> Path:
@@ -90,9 +92,12 @@ def test_compose_services_network_commands_and_images(run_dir):
 
 def test_services_find_the_router_by_name_and_wait_for_its_healthcheck(run_dir):
     s = normalized(run_dir)["services"]
-    for name in ("robot", "servo", "high-level"):
+    healthy = {"condition": "service_healthy", "required": True}
+    for name in ("robot", "servo", "high-level", "recorder"):
         assert s[name]["environment"]["BALLPLATE_ZENOH_CONNECT"] == "tcp/router:7447"
-        assert s[name]["depends_on"] == {"router": {"condition": "service_healthy", "required": True}}
+        # the robot's clock starts once the bus is being recorded (bus.mcap holds the whole run)
+        assert s[name]["depends_on"] == ({"router": healthy, "recorder": healthy} if name == "robot"
+                                         else {"router": healthy})
     router = s["router"]
     assert "depends_on" not in router and "BALLPLATE_ZENOH_CONNECT" not in router["environment"]
     hc = router["healthcheck"]
@@ -140,7 +145,7 @@ def test_secured_variant(run_dir, tmp_path):
     assert tls["enable_mtls"] is True and tls["listen_private_key"] == "/secure/router.key"
     acl = json.loads(cfg.get_json("access_control"))
     subjects = {u for sub in acl["subjects"] for u in sub["cert_common_names"]}
-    for name in ("robot", "servo", "high-level"):
+    for name in ("robot", "servo", "high-level", "recorder"):
         env = s[name]["environment"]
         assert name in subjects
         assert env["BALLPLATE_ZENOH_CONNECT"] == "tls/router:7447"
@@ -259,24 +264,30 @@ def test_container_configs_are_the_run_configs_with_container_paths(tmp_path):
     ServoConfig.from_dict(conf["servo"])
     hl = HighLevelConfig.from_dict(conf["high-level"])
     assert hl.exit_when_done and hl.max_duration == run.duration
+    from ballplate.bus_record_service import BusRecordConfig   # bus.mcap into the run directory
+
+    assert BusRecordConfig.from_dict(conf["recorder"]) == BusRecordConfig(run_dir="/run-dir", clock=run.clock)
     # a fixed-duration scenario cannot end by the high level's exit: refused with the reason
     r = subprocess.run([sys.executable, str(DEPLOY / "container_run.py"), "configs", str(tmp_path / "reg"),
                         "--scenario", "regulation"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "fixed duration" in r.stderr
 
 
-def _fake_container_run(d: Path, hl_exit: int, done: bool) -> None:
-    """The files a container run leaves: run.json, ground truth, plan, estimates, exit codes."""
+def _fake_container_run(d: Path, hl_exit: int, done: bool, final_turn: float = 0.0) -> None:
+    """The files a container run leaves: run.json, ground truth, plan, estimates, exit codes. The ball is at the
+    goal's orientation ([e1 e3 -e2]: +90 deg about x), or ``final_turn`` rad further about x."""
     from ballplate.scenarios import RunConfig
 
     cr = container_run()
     cr.write_configs(d, RunConfig.build("paper-test-1", driver="kinematic"))
     (d / "logs").mkdir()
     ts = [0.005 * k for k in range(401)]                       # 2 s; the ball reaches the goal at t=1.5
+    half = (math.pi / 2 + final_turn) / 2
+    qw, qx = math.cos(half), math.sin(half)
     rows = ["t,x,y,z,qw,qx,qy,qz,plate_roll,plate_pitch"]
     for t in ts:
         a = min(t / 1.5, 1.0)
-        rows.append(f"{t:.3f},0.08,{-0.047 - 0.033 * a if t <= 1.5 else -0.05:.5f},0.035,1,0,0,0,0,0")
+        rows.append(f"{t:.3f},0.08,{-0.047 - 0.033 * a if t <= 1.5 else -0.05:.5f},0.035,{qw:.9f},{qx:.9f},0,0,0,0")
     (d / "ground_truth.csv").write_text("\n".join(rows) + "\n")
     (d / "plan.json").write_text(json.dumps({"start": [0.08, -0.047], "goal": [0.08, -0.08], "waypoints": []}))
     est = ["t,x,y,vx,vy,meas_x,meas_y,meas_z,ref_x,ref_y,roll,pitch,phase"]
@@ -300,6 +311,16 @@ def test_container_report_cuts_at_the_high_levels_done(tmp_path):
     assert rep["container_timings"]["compose up (to high-level's exit)"] == 30.0
     assert json.loads((tmp_path / "report.json").read_text())["status"] == "completed"
     assert any("completed" in ln for ln in lines)
+
+
+def test_a_container_run_done_out_of_tolerance_is_failed_from_ground_truth(tmp_path):
+    """The high level's done is its belief: the report judges the true final errors, as a launcher run."""
+    cr = container_run()
+    _fake_container_run(tmp_path, hl_exit=0, done=True, final_turn=0.12)
+    code, rep, _ = cr.make_report(tmp_path, compose_exit=0)
+    assert code == 1 and rep["status"] == "failed", rep["end_reason"]
+    assert rep["end_reason"].startswith("out of tolerance: final orientation error 0.120 rad > 0.05 rad")
+    assert rep["metrics"]["final_orientation_error"] == pytest.approx(0.12, abs=1e-6)
 
 
 @pytest.mark.parametrize("hl_exit,done,compose_exit", [(1, False, 1), (0, False, 0), (1, True, 1)])
@@ -409,9 +430,11 @@ def test_paper_test_1_across_containers(tmp_path, request):
     killed = None
     try:
         ok = run_streaming(script + ["--secure", "--keep-images", "--run-dir", str(tmp_path / "t1")], env, say)
-        if ok.returncode == 0:   # the router container crashes mid-run; its restart policy brings it back
-            killed = run_streaming(script + ["--secure", "--keep-images", "--kill-router", "2", "--run-dir",
-                                             str(tmp_path / "router-killed")], env, say)
+        if ok.returncode == 0:   # the router container crashes mid-run; its restart policy brings it back.
+            # The marked ball: the high level sees what the outage did to the orientation and corrects it (the
+            # plain ball's odometry corrects only above 0.15 rad, and where the crash lands is wall-clock luck)
+            killed = run_streaming(script + ["--secure", "--keep-images", "--ball", "marked", "--kill-router", "2",
+                                             "--run-dir", str(tmp_path / "router-killed")], env, say)
     finally:   # without --keep-images: this run cleans up after all
         capped = run_streaming(script + ["--driver", "kinematic", "--duration", "2", "--run-dir",
                                          str(tmp_path / "capped")], env, say)
@@ -430,6 +453,10 @@ def test_paper_test_1_across_containers(tmp_path, request):
     assert {n: p["returncode"] for n, p in rep["processes"].items()} == {n: 0 for n in SERVICES}
     assert "phase settling -> done" in (tmp_path / "t1" / "logs" / "high-level.log").read_text()
     assert rep["container_timings"]["exit_code"] == 0
+    rec = rep["bus_recording"]          # the recorder service: every message of the bus in bus.mcap
+    assert rec is not None and rec["error"] is None, rec
+    assert rec["by_key"].get("stereo_images", 0) > 300 and rec["by_key"].get("joint_command", 0) > 1000, rec
+    assert (tmp_path / "t1" / "bus.mcap").stat().st_size == rec["bytes"]
     # the router's process killed 2 s into tracking: compose restarts it (unless-stopped), every client
     # reconnects by itself, the robot held the plate level meanwhile and lockstep resumes: Test 1 completes
     assert killed is not None and killed.returncode == 0, killed.stderr[-4000:] if killed else "not run"
@@ -570,7 +597,7 @@ def test_deploy_init_writes_what_compose_needs(tmp_path, secure):
     tls = json.loads(zcfg.get_json("transport/link/tls"))
     assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == f"{security.CONTAINER_SECURE_DIR}/ca.pem"
     assert all("lab2/" in k for rule in acl["rules"] for k in rule["key_exprs"])
-    for name in ("robot", "servo", "high-level"):
+    for name in ("robot", "servo", "high-level", "recorder"):
         e = s[name]["environment"]
         assert e["BALLPLATE_ZENOH_CONNECT"] == "tls/router:7447"
         assert e["BALLPLATE_ZENOH_TLS_KEY"] == f"/secure/{name}.key" and (gen / f"{name}.key").exists()

@@ -14,13 +14,16 @@ from ballplate.processes import PROCESS_MODULES as SERVICES, process_module
 
 
 def register(sub) -> None:
-    p = sub.add_parser("service", help="run one process of the stack (robot, servo, high-level, router)")
+    p = sub.add_parser("service", help="run one process of the stack (robot, servo, high-level, router, recorder)")
     p.add_argument("name", metavar="NAME", help=f"one of: {', '.join(SERVICES)}")
     p.add_argument("--config", required=True, metavar="FILE", help="the service's JSON config")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from ballplate_runtime.signals import defer_signals
+
+    defer_signals()   # first: a SIGTERM while the service imports must not be lost (PID 1 in a container)
     from ballplate.cli import UserError
 
     if args.name not in SERVICES:

@@ -47,3 +47,12 @@ services:
       - ${BALLPLATE_SECURE_DIR:-./secure/generated}/ca.pem:/secure/ca.pem:ro
       - ${BALLPLATE_SECURE_DIR:-./secure/generated}/high-level.pem:/secure/high-level.pem:ro
       - ${BALLPLATE_SECURE_DIR:-./secure/generated}/high-level.key:/secure/high-level.key:ro
+  recorder:
+    environment:
+      <<: *tls
+      BALLPLATE_ZENOH_TLS_CERT: /secure/recorder.pem
+      BALLPLATE_ZENOH_TLS_KEY: /secure/recorder.key
+    volumes:
+      - ${BALLPLATE_SECURE_DIR:-./secure/generated}/ca.pem:/secure/ca.pem:ro
+      - ${BALLPLATE_SECURE_DIR:-./secure/generated}/recorder.pem:/secure/recorder.pem:ro
+      - ${BALLPLATE_SECURE_DIR:-./secure/generated}/recorder.key:/secure/recorder.key:ro

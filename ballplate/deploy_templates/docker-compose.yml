@@ -66,6 +66,11 @@ services:
   robot:                                         # simulated robot: physics, cameras, lockstep master
     <<: *ballplate
     command: ["service", "robot", "--config", "/config/robot.json"]
+    depends_on:                                  # the clock starts once the bus is being recorded
+      router:
+        condition: service_healthy
+      recorder:
+        condition: service_healthy
     restart: "no"                                # the robot process decides safety itself: no blind restart
     healthcheck: &node_health                    # its liveliness token is on the bus (a probe session)
       test: ["CMD", "ballplate", "deploy", "health", "robot"]
@@ -87,6 +92,13 @@ services:
     healthcheck:
       <<: *node_health
       test: ["CMD", "ballplate", "deploy", "health", "high-level"]
+
+  recorder:                                      # bus.mcap: every message of the bus (no launcher records it here)
+    <<: *ballplate
+    command: ["service", "recorder", "--config", "/config/recorder.json"]
+    healthcheck:
+      <<: *node_health
+      test: ["CMD", "ballplate", "deploy", "health", "recorder"]
 
 networks:
   bus:
