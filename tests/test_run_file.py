@@ -115,9 +115,9 @@ def test_schema_command_prints_every_schema(capsys):
     code, out, err = main(["schema"], capsys)
     assert code == 0, err
     doc = json.loads(out)
-    assert set(doc) == {"run", "robot", "servo", "high-level"}
+    assert set(doc) == {"run", "robot", "servo", "high-level", "router", "recorder"}
     assert doc["run"]["additionalProperties"] is False and "perturb" in doc["run"]["properties"]
-    for name in ("robot", "servo", "high-level"):
+    for name in ("robot", "servo", "high-level", "router", "recorder"):
         assert "$defs" in doc[name] or "properties" in doc[name]
     code, out, _ = main(["schema", "servo"], capsys)
     assert code == 0 and json.loads(out) == doc["servo"]
