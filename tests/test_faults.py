@@ -28,7 +28,9 @@ from ballplate.report import GROUND_TRUTH_COLUMNS, read_csv
 from ballplate.scenarios import FaultSpec, ScenarioError
 from ballplate_common import messages as m
 from hil_sim.driver import ConfigError
-from hil_sim.robot_process import LoopIO, RobotLoop, RobotProcessConfig
+from hil_sim.process.config import RobotProcessConfig
+from hil_sim.process.io import LoopIO
+from hil_sim.process.loop import RobotLoop
 from tests.support import rerun
 
 DRIVER = os.environ.get("BALLPLATE_FAULT_DRIVER")

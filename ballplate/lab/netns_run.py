@@ -106,7 +106,7 @@ def _proxy_stats(path: Path) -> dict[str, Any]:
 
 def image_bytes(cfg: RunConfig, frames: int) -> int:
     """Pixel bytes of ``frames`` stereo pairs at the robot's camera size (what must cross the image link)."""
-    from hil_sim.robot_process import RobotProcessConfig
+    from hil_sim.process.config import RobotProcessConfig
 
     rc = RobotProcessConfig.from_dict(cfg.robot_config(""))
     rig = rc.station.stereo_rig()
