@@ -115,6 +115,9 @@ def run_campaign(cfg: CampaignConfig, *, resume: bool = False, progress: TextIO 
     import ray
 
     previous_term = signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM: as Ctrl-C
+    # SIGINT explicitly too: a campaign started in the background by a script inherits SIGINT ignored (POSIX
+    # shells do that to asynchronous commands) and would not stop for a `kill -INT` (seen: a `pkill -INT` ignored)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     task = ray.remote(num_cpus=1, max_retries=0)(run_trial)
     host = socket.gethostname()
     # the trial's environment is the driver's, not the Ray worker's (which sets thread counts of its own)
@@ -175,6 +178,7 @@ def run_campaign(cfg: CampaignConfig, *, resume: bool = False, progress: TextIO 
     finally:
         bar.finish()
         signal.signal(signal.SIGTERM, previous_term)
+        signal.signal(signal.SIGINT, previous_int)
         summary = save()
         try:
             campaign_figure(summary, out / "campaign.png")
