@@ -357,3 +357,73 @@ def test_lockstep_master_and_servo_thread_on_one_memory_bus():
         node.close()
     assert not loop.is_alive()
     assert master.participants == set() and master.dropped[-1][1:] == ("servo", "liveliness lost")
+
+
+# --------------------------------------------------------------------------------------------- the high level
+def test_high_level_routing_on_a_memory_bus(tmp_path):
+    """A real HighLevelService on a MemoryNode, the robot as a peer node (calibration, joint states, stereo
+    pairs every 4th tick, ticks): calibrated, every tick acked after its outputs, a status per frame; what the
+    bus or the service refuses is counted in its status; a router loss stops its setpoints."""
+    from ballplate_common.camera import StereoRigConfig
+    from ballplate_common.station import StationConfig
+    from services.highlevel.config import HighLevelConfig
+    from services.highlevel.service import HighLevelService
+
+    arm = StationConfig().arm_model()
+    calib = StereoRigConfig(width=64, height=48).build()
+    bus = MemoryBus()
+    robot = MemoryNode("robot", bus).open()
+    robot.subscribe(keys.HIGHLEVEL_STATUS)
+    robot.subscribe(keys.CLOCK_ACK, wildcard=True)
+    node = MemoryNode("high-level", bus).open()
+    cfg = HighLevelConfig.from_dict({"clock": "lockstep", "run_dir": str(tmp_path / "run"), "goal": [0.08, -0.08],
+                                     "goal_rotation": [1, 0, 0, 0, 0, -1, 0, 1, 0]})
+    service = HighLevelService(cfg, node)
+    pubs = {s.name: robot.publisher(s) for s in (keys.STEREO_CALIBRATION, keys.JOINT_STATE, keys.STEREO_IMAGES,
+                                                 keys.CLOCK_TICK)}
+    statuses: list[m.HighLevelStatus] = []
+    acks: list[m.ClockAck] = []
+    blank = bytes(64 * 48)
+
+    def tick(k: int) -> None:
+        t = k * DT
+        pubs["joint_state"].put(m.JointState(stamp=t, name=list(arm.joint_names),
+                                             position=[float(v) for v in StationConfig().home_q],
+                                             velocity=[0.0] * arm.dof, effort=[0.0] * arm.dof))
+        if k % 4 == 0:
+            pubs["stereo_images"].put(m.StereoImagePair(stamp=t, width=64, height=48, left=blank, right=blank))
+        pubs["clock_tick"].put(m.ClockTick(stamp=t, seq=k, period=DT))
+        for ev in drain(node):
+            service.handle(ev)
+        for ev in drain(robot):
+            (statuses if isinstance(ev.msg, m.HighLevelStatus) else acks if isinstance(ev.msg, m.ClockAck)
+             else []).append(ev.msg)
+
+    pubs["stereo_calibration"].put(calib.to_msg(stamp=0.0))   # published (the robot also serves it)
+    for k in range(1, 81):
+        tick(k)
+    assert service.core.calibration is not None
+    assert [a.seq for a in acks] == list(range(1, 81))
+    assert statuses[0].stamp == pytest.approx(DT) and statuses[0].detail == "no images"   # before the first pair
+    # then one per stereo pair, at its tick; no ball in blank images
+    assert [s.stamp for s in statuses[1:]] == pytest.approx([4 * DT * i for i in range(1, 21)])
+    assert {(s.phase, s.detail) for s in statuses[1:]} == {("acquiring", "looking for the ball")}
+    assert statuses[-1].rejected == 0
+
+    bus.put(keys.STEREO_IMAGES.key(), b"\x00garbage")                  # refused at the node
+    pubs["stereo_images"].put(m.StereoImagePair(stamp=81 * DT, width=32, height=32, left=bytes(1024),
+                                                right=bytes(1024)))    # refused by the service: not calibrated size
+    for k in range(81, 89):
+        tick(k)
+    assert node.rejections.by_key == {"stereo_images": 1}
+    assert statuses[-1].rejected == 2 and [a.seq for a in acks][-1] == 88
+
+    assert service.commanding
+    node.lose_router()
+    for ev in drain(node):
+        service.handle(ev)
+    assert not service.commanding and len(service.router_lost) == 1
+    node.restore_router()
+    for ev in drain(node):
+        service.handle(ev)
+    assert service.commanding
