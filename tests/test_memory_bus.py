@@ -427,3 +427,4 @@ def test_high_level_routing_on_a_memory_bus(tmp_path):
     for ev in drain(node):
         service.handle(ev)
     assert service.commanding
+    service.core.close()   # its run files
