@@ -78,6 +78,14 @@ step() {  # step NAME COMMAND...: run and time one step
 
 mkdir -p "$WORK"
 WORK="$(cd "$WORK" && pwd)"
+# the image is 2 GB and its build needs about as much again: say so now, not as "no space left on device" at
+# the end of a pip install inside the build (seen when a machine's /tmp had filled up)
+NEED_KB=$((5 * 1024 * 1024))
+FREE_KB="$(df -Pk "$WORK" | awk 'NR == 2 {print $4}')"
+if [ -n "$FREE_KB" ] && [ "$FREE_KB" -lt "$NEED_KB" ]; then
+  echo "podman-run.sh: $WORK has $((FREE_KB / 1024)) MB free; the image and its build need about 5 GB" >&2
+  exit 2
+fi
 RUN_DIR="${RUN_DIR:-$WORK/runs/$(date +%Y%m%d-%H%M%S)}"
 mkdir -p "$RUN_DIR/config" "$RUN_DIR/logs"
 RUN_DIR="$(cd "$RUN_DIR" && pwd)"
