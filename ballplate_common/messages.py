@@ -53,25 +53,50 @@ class Message(msgspec.Struct, frozen=True, tag_field="schema", kw_only=True):
 
 
 # --------------------------------------------------------------------------------------------- clock
-class ClockTick(Message, frozen=True, tag="ClockTick/1"):
-    """Lockstep: simulated time ``stamp`` has been reached; participants answer with :class:`ClockAck`."""
+TickStage = Literal["all", "sense", "act"]
 
-    period: float  # s until the next tick
+
+class ClockTick(Message, frozen=True, tag="ClockTick/2"):
+    """Lockstep: simulated time ``stamp`` has been reached; participants answer with :class:`ClockAck`.
+
+    ``stage`` (v2; ``ballplate_runtime.lockstep`` has the protocol): ``all``, one exchange per control period,
+    every participant does its work for ``stamp``; ``sense`` then ``act``, one exchange per camera frame: at a
+    ``sense`` tick the participants that turn the robot's state into setpoints work (the high level), at the
+    ``act`` tick after it the ones that turn setpoints into commands work, one control period for each of
+    ``stamps`` (the servo: ``stamps[0] == stamp``, the periods until the next exchange). A participant acks a
+    tick of the other stage at once, without working."""
+
+    period: float  # s of one control period
+    stage: TickStage = "all"
+    stamps: list[float] = []   # act: the control periods this exchange covers (empty: [stamp])
 
     def validate(self) -> None:
         super().validate()
         _finite("period", self.period)
         if not 0 < self.period <= 1.0:
             raise MessageError(f"period out of range ({self.period})")
+        if len(self.stamps) > 64:
+            raise MessageError(f"{len(self.stamps)} stamps in one tick (at most 64)")
+        if self.stamps:
+            _finite_seq("stamps", self.stamps)
+            if self.stamps[0] != self.stamp or any(b <= a for a, b in zip(self.stamps, self.stamps[1:])):
+                raise MessageError("stamps must start at the tick's stamp and increase")
+
+    def periods(self) -> list[float]:
+        """The control periods to work through at this tick (its stamp alone unless ``stamps`` says more)."""
+        return list(self.stamps) if self.stamps else [self.stamp]
 
 
-class ClockAck(Message, frozen=True, tag="ClockAck/2"):
+class ClockAck(Message, frozen=True, tag="ClockAck/3"):
     """Lockstep: ``participant`` has done all its work for tick ``seq`` (its outputs were published first).
     ``incarnation`` names the process instance (as in its ``clock/participant/<name>/<incarnation>`` token):
-    a restarted process is a new participant, and an ack of the killed one's is not taken for it (v2)."""
+    a restarted process is a new participant, and an ack of the killed one's is not taken for it (v2).
+    ``wake`` (v3): the bus time by which this participant needs its next ``sense`` tick (e.g. a frame without
+    images is due), or -1 for no particular time; only a ``sense`` ack's wake shapes the exchange it ends."""
 
     participant: str
     incarnation: str
+    wake: float = -1.0
 
     def validate(self) -> None:
         super().validate()
@@ -79,6 +104,7 @@ class ClockAck(Message, frozen=True, tag="ClockAck/2"):
             raise MessageError("participant name empty or too long")
         if not self.incarnation or len(self.incarnation) > 64:
             raise MessageError("incarnation empty or too long")
+        _finite("wake", self.wake)
 
 
 # --------------------------------------------------------------------------------------------- robot

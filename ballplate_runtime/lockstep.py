@@ -6,15 +6,32 @@ Protocol (keys in ``ballplate_common.keys``):
    ``clock/participant/<name>/<incarnation>``: ``incarnation`` is a fresh random id per process start, so a
    restarted process is a *new* participant, never mistaken for the one it replaces.
 2. The master (the simulated robot) publishes its state for time t_k (joint state, images due at t_k, ...),
-   then ``ClockTick(seq=k, stamp=t_k)``.
-3. Each participant does its work for t_k, publishes its outputs, *then* ``ClockAck(seq=k, incarnation)`` on
+   then a ``ClockTick(seq, stamp=t_k)``.
+3. Each participant does its work for t_k, publishes its outputs, *then* ``ClockAck(seq, incarnation)`` on
    ``clock/ack/<name>``. Zenoh delivers one session's messages in order through the router, so the
    master has every output of tick k once it holds all acks of tick k.
 4. The master applies the outputs and steps to t_{k+1}.
 
-Determinism rule for participants: at tick k use only peer outputs stamped *before* t_k (outputs of
-other participants for tick k race with your own processing of tick k; the robot's state for t_k does
-not, it was published before the tick).
+Two exchange patterns (``ClockTick.stage``; the robot's ``lockstep_exchange`` chooses):
+
+* ``period``: one ``stage="all"`` tick per control period; every participant works at every tick.
+* ``frame`` (the default): one exchange per camera frame, in two stages at the same t_k. The ``sense`` tick
+  goes first: the high level works (the frame's images were published before it) and says in its ack's
+  ``wake`` when it needs its next tick at the latest (a frame without images falls due); the servo acks at
+  once. Then the master fixes the exchange's length, the periods t_k .. t_{k+n-1} until the next one (the next
+  period at which a stereo pair can be published, any participant's ``wake``, or ``max_periods``), and
+  publishes the ``act`` tick with those ``stamps``: the servo runs its control period for each in turn (with
+  the setpoint the sense stage just produced usable from t_{k+1}, as in ``period``), publishes the n commands,
+  and acks; the high level acks at once. The master then publishes the joint state and applies the command of
+  each period t_{k+1} .. t_{k+n-1} without waiting on anyone.
+
+  The ticks a participant sees are the same in both patterns wherever it has work, and what it may use at each
+  is the same: so the trajectories are identical, bit for bit (a test runs both). The one difference is what
+  the servo has *measured* when it computes t_{k+i}: the joint state of t_k (it uses the measured state only to
+  start, and to re-seed after a stall of the robot's joint states longer than ``reseed_after``, 50 ms, far
+  above the 15 ms an exchange can add). A participant that needs every period's feedback (a joint-level
+  controller closing a loop at 200 Hz) sets ``wake`` to the next period in every ``sense`` ack, which makes
+  every period an exchange, or the run uses ``lockstep_exchange = "period"``.
 
 The master never waits forever, and an ack cannot be forged into the future:
 
@@ -70,9 +87,11 @@ class LockstepParticipant:
         self._ack = node.publisher(keys.CLOCK_ACK, node=self.name)
         node.declare_token(keys.CLOCK_PARTICIPANT, node=self.name, incarnation=self.incarnation)
 
-    def ack(self, tick: msgs.ClockTick) -> None:
+    def ack(self, tick: msgs.ClockTick, wake: float = -1.0) -> None:
+        """Done with ``tick`` (publish its outputs first); ``wake``: the bus time by which the next ``sense``
+        tick is needed (-1: no particular time)."""
         self._ack.put(msgs.ClockAck(stamp=tick.stamp, seq=tick.seq, participant=self.name,
-                                    incarnation=self.incarnation))
+                                    incarnation=self.incarnation, wake=wake))
 
 
 @dataclass(eq=False)          # identity semantics: a set of incarnations
@@ -84,6 +103,7 @@ class _Member:
     first_waited: float | None = None  # never acked: monotonic time another participant first acked a tick
                                        # it was waited for on (its join clock starts)
     excluded: str = ""                 # non-empty: dropped for silence (token still up), the reason
+    wake: float = -1.0                 # the wake of its newest accepted ack
 
 
 class LockstepMaster:
@@ -105,6 +125,7 @@ class LockstepMaster:
         self.dropped: list[tuple[float, str, str]] = []   # (sim time, participant, reason)
         self.acks_rejected = 0
         self.acks_late = 0                           # acks of incarnations that left (in flight): ignored
+        self.joins = 0                               # incarnations that registered (restarts included)
         self._gone: dict[tuple[str, str], None] = {}  # the last incarnations that left or were replaced
         self._now = 0.0
         self._tick_pub = node.publisher(keys.CLOCK_TICK)
@@ -133,6 +154,7 @@ class LockstepMaster:
                     self._drop(cur, f"replaced by incarnation {inc}")
                     self._left(cur)
                 self._live[name] = _Member(name, inc)
+                self.joins += 1
                 log.info("lockstep: participant %s joined at t=%.3f (incarnation %s)", name, self._now, inc)
             elif cur is not None and cur.incarnation == inc:
                 del self._live[name]
@@ -167,7 +189,7 @@ class LockstepMaster:
                 elif ack.seq != m.acked:    # a repeated ack of the last tick is harmless, anything else is not
                     self._reject_ack(f"ack of {ack.participant!r} for tick {ack.seq} while waiting on {self._seq}")
                 return
-            m.acked, m.ever_acked = ack.seq, True
+            m.acked, m.ever_acked, m.wake = ack.seq, True, ack.wake
             if m.excluded:
                 log.warning("lockstep: participant %s acks again at t=%.3f (was dropped: %s); waited for "
                             "from the next tick", m.name, self._now, m.excluded)
@@ -199,13 +221,18 @@ class LockstepMaster:
                     raise TimeoutError(f"lockstep participants did not register: {', '.join(missing)}")
                 self._cv.wait(min(left, 0.1))
 
-    def tick(self, seq: int, t: float, period: float) -> None:
+    def tick(self, seq: int, t: float, period: float, stage: msgs.TickStage = "all",
+             stamps: list[float] | None = None) -> float | None:
+        """Publish tick ``seq`` and wait for every live participant's ack; the earliest ``wake`` among those
+        acks (None: nobody asked for a time). A participant that registered meanwhile (a restart) has not been
+        asked yet: a sense tick then returns ``t`` itself as the wake, so that the next period is an exchange."""
         start = time.monotonic()
         with self._cv:
+            joins = self.joins
             self._now, self._seq = t, seq
             # registered by now: it subscribed the tick before declaring its token, so it receives this one
             waiting_for = {m for m in self._live.values() if not m.excluded}
-        self._tick_pub.put(msgs.ClockTick(stamp=t, seq=seq, period=period))
+        self._tick_pub.put(msgs.ClockTick(stamp=t, seq=seq, period=period, stage=stage, stamps=stamps or []))
         with self._cv:
             while True:
                 # participants that left or were replaced are not waited for; ones that joined meanwhile start
@@ -214,7 +241,9 @@ class LockstepMaster:
                 pending = [m for m in waiting_for if id(m) in live and not m.excluded and m.acked < seq]
                 if not pending or (self._stop is not None and self._stop.is_set()) \
                         or (self._abort is not None and self._abort()):
-                    return
+                    if stage == "sense" and self.joins != joins:
+                        return t
+                    return min((m.wake for m in waiting_for if m.acked >= seq and m.wake >= 0), default=None)
                 now = time.monotonic()
                 if any(m.acked >= seq for m in waiting_for):   # someone answered this tick: join clocks run
                     for m in pending:

@@ -13,6 +13,7 @@ class TickGuard:
     A schema-valid tick can still be wrong: a duplicate, one going back in time, or one far ahead of the
     clock (acking a forged ``seq = 10**9`` would tell the master we are done with every future tick, and
     lockstep would silently stop waiting for us). Such ticks are counted and neither processed nor acked.
+    Time must advance from tick to tick, except from a ``sense`` tick to the ``act`` tick of the same exchange.
     ``resync_after`` consecutive rejections are taken as a restarted master: the clock is followed again.
     """
 
@@ -23,6 +24,7 @@ class TickGuard:
         self.log = logger or logging.getLogger("ballplate_runtime.lockstep")
         self.seq: int | None = None
         self.stamp = -math.inf
+        self.stage = "all"
         self.rejected = 0
         self._streak = 0
         self.resync_after = resync_after
@@ -30,7 +32,8 @@ class TickGuard:
     def accept(self, tick: msgs.ClockTick) -> bool:
         ok = self.seq is None or (
             self.seq < tick.seq <= self.seq + self.MAX_SEQ_JUMP
-            and self.stamp < tick.stamp <= self.stamp + self.MAX_TIME_JUMP)
+            and (self.stamp < tick.stamp <= self.stamp + self.MAX_TIME_JUMP
+                 or (tick.stamp == self.stamp and self.stage == "sense" and tick.stage == "act")))
         if not ok:
             self._streak += 1
             if self._streak < self.resync_after:
@@ -41,5 +44,5 @@ class TickGuard:
                 return False
             self.log.warning("clock restarted? following tick seq %d at t=%.4f", tick.seq, tick.stamp)
         self._streak = 0
-        self.seq, self.stamp = tick.seq, tick.stamp
+        self.seq, self.stamp, self.stage = tick.seq, tick.stamp, tick.stage
         return True

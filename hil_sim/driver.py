@@ -493,3 +493,14 @@ class RobotDriver(abc.ABC):
 
     def _step(self, dt: float) -> None:
         raise NotImplementedError
+
+    def period_times(self, n: int, dt: float) -> list[float]:
+        """Simulated drivers: the clock at the next ``n`` steps of ``dt`` from now (``now()`` first), exactly as
+        :meth:`now` will read then (a lockstep exchange announces them). The default adds ``dt``."""
+        t = self.now()
+        return [t + i * dt for i in range(n)]
+
+    def next_capture_time(self) -> float | None:
+        """Simulated drivers: the driver time of the next stereo pair after the current one (``math.inf``: no
+        images); None when the driver cannot say (every lockstep period is then an exchange)."""
+        return None

@@ -90,6 +90,11 @@ class ImageLink(Generic[F]):
         self.stats.delay_max = max(self.stats.delay_max, d)
         return frame
 
+    def earliest_publication(self, next_capture: float) -> float:
+        """The earliest driver time at which :meth:`pop` can return a pair, given the next capture's time: the
+        due time of a queued pair, or that capture's plus the latency (jitter only adds)."""
+        return min([due for _, due, _ in self._queue] + [next_capture + self.latency])
+
     @property
     def in_flight(self) -> int:
         return len(self._queue)

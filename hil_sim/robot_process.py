@@ -63,6 +63,7 @@ def run_process(config: RobotProcessConfig, stop: threading.Event | None = None)
             from ballplate_runtime.stats import write_stats
 
             write_stats(config.stats_file, node, sim_time=s.sim_time, periods=s.periods, frames=s.frames,
+                        exchanges=s.exchanges,
                         stalls=s.stalls, wall_time=s.wall_time, image_blackouts=loop.blackouts.summary(),
                         image_link=loop.image_link.summary() if loop.image_link is not None else None,
                         dropped_participants=[list(d) for d in (io.master.dropped if io.master else [])],

@@ -167,6 +167,16 @@ class SimulatedDriver(RobotDriver):
     def physics_steps(self) -> int:
         return self._n
 
+    def period_times(self, n: int, dt: float) -> list[float]:
+        k = self._ratio(dt, "period")
+        return [(self._n + i * k) * self.physics_dt for i in range(n)]   # as _now() will compute them
+
+    def next_capture_time(self) -> float | None:
+        if not self.config.images:
+            return math.inf
+        fe = self._frame_every        # a pair is snapshotted whenever the step count reaches a multiple
+        return (self._n // fe + 1) * fe * self.physics_dt
+
     def _step(self, dt: float) -> None:
         n = round(dt / self.physics_dt)
         if n < 1 or abs(n * self.physics_dt - dt) > 1e-9:

@@ -175,6 +175,26 @@ def test_cam_from_world_cached_inverse_is_a_copy():
     np.testing.assert_array_equal(cam_from_world(calib, "right"), np.linalg.inv(calib.world_from_right))
 
 
+def test_the_dot_searchs_ray_grid_is_pixels_to_rays_bit_for_bit():
+    """The marked ball's dot search slices one per-camera grid of pixel rays instead of undistorting its window
+    anew each frame: the same values, with and without lens distortion, in any window."""
+    from ballplate_common.camera import CameraIntrinsics
+    from ballplate_common.vision.orientation import _ray_grid
+    from ballplate_common.vision.stereo import pixels_to_rays
+
+    rng = np.random.default_rng(5)
+    for dist in ((), (-0.12, 0.05, 0.001, -0.0008, 0.0)):
+        intr = CameraIntrinsics(640, 480, 600.0, 601.0, 319.5, 239.5, dist)
+        grid = _ray_grid(intr)
+        assert grid.shape == (480, 640, 3) and not grid.flags.writeable and _ray_grid(intr) is grid
+        for _ in range(30):
+            x0, y0 = int(rng.integers(0, 560)), int(rng.integers(0, 400))
+            x1, y1 = x0 + int(rng.integers(8, 80)), y0 + int(rng.integers(8, 80))
+            uu, vv = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
+            np.testing.assert_array_equal(grid[y0:y1, x0:x1].reshape(-1, 3),
+                                          pixels_to_rays(intr, np.column_stack((uu.ravel(), vv.ravel()))))
+
+
 def test_filter_matrices_cached_per_dt():
     from ballplate_common.vision.filter import BallFilter, FilterConfig
 

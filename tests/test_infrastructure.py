@@ -39,7 +39,7 @@ class _BusIO(LoopIO):
         self.polls = 0
         self.back = False
 
-    def tick(self, seq: int, t: float, period: float) -> None:
+    def tick(self, seq: int, t: float, period: float, stage: str = "all", stamps=None) -> None:
         self.ticks.append((seq, t))
 
     def ground_truth(self, msg: m.GroundTruth) -> None:
@@ -59,10 +59,12 @@ class _BusIO(LoopIO):
         return "Zenoh router lost (test)"
 
 
-def test_without_the_bus_the_robot_levels_the_plate_holds_and_pauses_the_clock():
+@pytest.mark.parametrize("exchange", ["frame", "period"])
+def test_without_the_bus_the_robot_levels_the_plate_holds_and_pauses_the_clock(exchange):
     # the attack: the plate held tilted (7.9 / -16.2 mrad) while the robot simulated on uncontrolled
     cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "duration": 0.8, "publish_images": False,
-                                        "driver_config": {"initial_tilt": [0.0079, -0.0162]}})
+                                        "driver_config": {"initial_tilt": [0.0079, -0.0162]},
+                                        "lockstep_exchange": exchange})
     io = _BusIO(lost_from=0.2)
     loop = RobotLoop(cfg.make_driver(), cfg, io)
     assert loop.run() == 0
@@ -82,7 +84,12 @@ def test_without_the_bus_the_robot_levels_the_plate_holds_and_pauses_the_clock()
     assert safe["left_at"] - safe["level_at"] == pytest.approx(0.05, abs=2 * PERIOD)
     assert io.polls > 30                                                 # it did wait, paused
     seqs = [s for s, _ in io.ticks]
-    assert seqs == sorted(seqs) and ticks[-1] == pytest.approx(0.8 - PERIOD, abs=1e-9)
+    assert seqs == sorted(seqs)
+    if exchange == "period":
+        assert ticks[-1] == pytest.approx(0.8 - PERIOD, abs=1e-9)
+    else:   # no images: an exchange every 4 periods (lockstep_max_periods), restarted when the bus came back
+        assert 0.8 - 4 * PERIOD - 1e-9 <= ticks[-1] <= 0.8 - PERIOD + 1e-9
+        assert any(abs(tk - safe["left_at"]) < PERIOD + 1e-9 for tk in ticks)
     assert np.allclose(np.diff(t), PERIOD)                               # no gap, no burst in the records
     states = [s for s, d in io.lifecycles]
     assert ("inactive", "safe state: Zenoh router lost (test)") in io.lifecycles and states[-2:] == ["active",

@@ -100,9 +100,11 @@ def test_messages_decode_to_their_structs_with_stamps_and_ticks(bus):
             ticks.append((msg.seq, msg.stamp))
             tick_ns.add(round(msg.stamp * 1e9))
         assert m.log_time in tick_ns, (channel.topic, m.log_time)
-    assert len(ticks) >= 290 and n_typed > 1000                      # 1.5 s at 200 Hz
+    assert len(ticks) >= 145 and n_typed > 1000                      # 1.5 s: a sense and an act tick per frame
     assert [s for s, _ in ticks] == list(range(ticks[0][0], ticks[0][0] + len(ticks)))
-    assert all(b[1] > a[1] for a, b in zip(ticks, ticks[1:]))
+    assert all(b[1] >= a[1] for a, b in zip(ticks, ticks[1:]))      # time never goes back ...
+    stamps = [t for _, t in ticks]
+    assert all(stamps.count(t) == 2 for t in stamps[:-1])            # ... and stands still only within a frame
 
 
 def test_drops_are_counted_and_reported(tmp_path):

@@ -66,6 +66,66 @@ def _stop(proc: subprocess.Popen) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def test_frame_exchange_sense_then_act_with_the_periods_up_to_the_next_pair(zenoh_router, tmp_path) -> None:
+    """The default pattern (ballplate_runtime.lockstep): per camera frame a ``sense`` tick, then an ``act`` tick
+    carrying the periods up to the next stereo pair (20 ms: four), or up to the ``wake`` a sense ack asks for;
+    the participant's command for each of those periods is applied in that period, and the joint state of
+    every period is still published."""
+    from ballplate_runtime.lockstep import LockstepParticipant
+
+    observer = _open("observer")
+    observer.subscribe(keys.JOINT_STATE)
+    fake = _open("fake")
+    part = LockstepParticipant(fake)
+    cmd_pub = fake.publisher(keys.JOINT_COMMAND)
+    proc = _start(tmp_path, {"driver": "kinematic", "out_dir": str(tmp_path), "required_participants": ["fake"],
+                             "participant_timeout": 60, "hold_tilt": None})
+    exchanges = []
+    try:
+        js0 = _next(observer, "joint_state")
+        q0 = np.array(js0.position)
+        seq = 0
+        for e in range(12):
+            sense = _next(fake, "clock_tick")
+            assert sense.stage == "sense" and sense.seq == seq and sense.stamps == []
+            wake = sense.stamp + 0.007 if e == 6 else -1.0     # once: wake me at 7 ms (the first period after: 10)
+            part.ack(sense, wake=wake)
+            act = _next(fake, "clock_tick")
+            assert act.stage == "act" and act.seq == seq + 1 and act.stamp == sense.stamp
+            exchanges.append(act.stamps)
+            for i, t in enumerate(act.stamps):     # a distinct target per period: joint 7 at 0.01 rad per period
+                q = q0.copy()
+                q[6] += 0.01 * round(t / PERIOD)
+                cmd_pub.put(m.JointCommand(stamp=t, seq=round(t / PERIOD) + 1, position=q.tolist(),
+                                           velocity=[0.0] * 7))
+            part.ack(act)
+            seq += 2
+        time.sleep(0.5)
+        states = []
+        while True:
+            try:
+                ev = observer.events.get(timeout=0.2)
+            except queue.Empty:
+                break
+            if ev.key_name == "joint_state":
+                states.append(ev.msg)
+    finally:
+        rc, err = _stop(proc)
+        fake.close()
+        observer.close()
+    assert rc == 0, err
+    # four periods per exchange (a pair every 20 ms), but the one after the wake: 10 ms, then back on the pairs
+    lengths = [len(x) for x in exchanges]
+    assert lengths == [4] * 6 + [2, 2] + [4] * 4, lengths
+    flat = [t for x in exchanges for t in x]
+    assert flat == pytest.approx([k * PERIOD for k in range(len(flat))], abs=1e-12)   # no period skipped or twice
+    # every period's command was applied in its own period: joint 7 moves on by 0.01 rad per period
+    # (the kinematic arm tracks its target within the period, up to its joint speed limit of 2.6 rad/s = 0.013)
+    by_stamp = {round(s.stamp / PERIOD): s.position[6] for s in states}
+    steps = [by_stamp[k + 1] - by_stamp[k] for k in range(5, len(flat) - 1) if k in by_stamp and k + 1 in by_stamp]
+    assert len(steps) > 20 and np.allclose(steps, 0.01, atol=1e-6), steps
+
+
 def test_lockstep_with_a_participant_that_vanishes(zenoh_router, tmp_path) -> None:
     from ballplate_runtime.lockstep import LockstepParticipant
 
@@ -77,7 +137,8 @@ def test_lockstep_with_a_participant_that_vanishes(zenoh_router, tmp_path) -> No
     cmd_pub = fake.publisher(keys.JOINT_COMMAND)
     proc = _start(tmp_path, {"driver": "kinematic", "out_dir": str(tmp_path), "required_participants": ["fake"],
                              "participant_timeout": 60, "ball_start": [0.02, 0.01], "hold_tilt": None,
-                             "join_timeout": 30})   # this test holds its first ack on purpose
+                             "join_timeout": 30,    # this test holds its first ack on purpose
+                             "lockstep_exchange": "period"})   # one tick per period (the frame pattern: below)
     try:
         # ticks wait for acks: hold the ack of tick 0, no tick 1 comes
         tick0 = _next(fake, "clock_tick")

@@ -22,6 +22,7 @@ Pure: numpy, OpenCV and scipy only.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -119,6 +120,17 @@ class OrientationEstimate:
         return self.ok and self.margin_images >= OrientationConfig.ok_margin
 
 
+@functools.lru_cache(maxsize=8)
+def _ray_grid(intr: CameraIntrinsics) -> np.ndarray:
+    """Unit rays (height, width, 3) through every pixel of a camera, computed once: the dot search needs the
+    rays of a few thousand pixels a view each frame, and undistorting them anew was most of its time. The same
+    per-pixel values as :func:`pixels_to_rays` on any subset (each point is undistorted on its own)."""
+    uu, vv = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
+    grid = pixels_to_rays(intr, np.column_stack((uu.ravel(), vv.ravel()))).reshape(intr.height, intr.width, 3)
+    grid.setflags(write=False)
+    return grid
+
+
 def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, center_world: np.ndarray,
                rho: float, cfg: OrientationConfig, side: str) -> list[Dot]:
     C = T_cw[:3, :3] @ center_world + T_cw[:3, 3]
@@ -137,8 +149,7 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
     k = 2 * int(math.ceil(0.42 * r_px)) + 1
     shade = cv2.morphologyEx(roi, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     h, w = roi.shape
-    uu, vv = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
-    rays = pixels_to_rays(intr, np.column_stack((uu.ravel(), vv.ravel())))
+    rays = _ray_grid(intr)[y0:y1, x0:x1].reshape(-1, 3)
     b = rays @ C
     disc = b * b - (C @ C - rho * rho)
     hit = disc > 0.0

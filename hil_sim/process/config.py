@@ -7,7 +7,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ballplate_common.config import ClockKind
 from ballplate_common.station import StationConfig
@@ -36,6 +36,10 @@ class RobotProcessConfig:
     start_after: list[str] = field(default_factory=list)   # realtime: the clock starts once these nodes are
                                             # alive on the bus (a run's time starts when the stack is up, however
                                             # long a loaded machine takes to start it); [] = at once
+    lockstep_exchange: Literal["frame", "period"] = "frame"   # ballplate_runtime.lockstep: one two-stage
+                                            # exchange per camera frame, or one per control period (identical
+                                            # trajectories; "period" is the 200 Hz-feedback pattern)
+    lockstep_max_periods: int = 4           # frame exchange: at most this many periods per exchange
     stall_timeout: float = 30.0             # wall s a live participant may stay silent before it is dropped
     join_timeout: float = 1.0               # wall s a registered participant may go without its first ack
     stall_threshold: float = 0.05           # s late = a stall (realtime): log, simulate the missed periods
@@ -64,6 +68,8 @@ class RobotProcessConfig:
         for a, b in self.image_blackouts:
             if not (math.isfinite(a) and math.isfinite(b) and 0 <= a < b):
                 raise ConfigError(f"image_blackouts: [{a}, {b}] is not an interval [start, end) of times >= 0")
+        if not (isinstance(self.lockstep_max_periods, int) and 1 <= self.lockstep_max_periods <= 64):
+            raise ConfigError(f"lockstep_max_periods must be in [1, 64] (got {self.lockstep_max_periods})")
         for n in ("participant_timeout", "stall_timeout", "join_timeout", "stall_threshold"):
             if not getattr(self, n) > 0:
                 raise ConfigError(f"{n} must be positive")

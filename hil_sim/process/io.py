@@ -35,11 +35,19 @@ class LoopIO:
     def start(self) -> None:
         """Called once before the first period (lockstep: wait for the required participants)."""
 
-    def tick(self, seq: int, t: float, period: float) -> None:
-        """The clock: between publishing t_k's state and applying commands (lockstep: tick + acks)."""
-
-    def latest_command(self) -> msgs.JointCommand | None:
+    def tick(self, seq: int, t: float, period: float, stage: msgs.TickStage = "all",
+             stamps: list[float] | None = None) -> float | None:
+        """The clock: between publishing t_k's state and applying commands (lockstep: tick + acks). Returns
+        the earliest ``wake`` the participants asked for (None: none)."""
         return None
+
+    def latest_command(self, upto: float | None = None) -> msgs.JointCommand | None:
+        """The command to apply now: the newest received (``upto`` given: the newest stamped at or before it;
+        later ones stay queued for their periods)."""
+        return None
+
+    def discard_commands(self) -> None:
+        """Forget the commands received and not applied (the loop leaves its safe state: they are stale)."""
 
     def bus_fault(self) -> str | None:
         """Why the controllers cannot reach this process now (the router lost; lockstep: no participant
@@ -72,7 +80,7 @@ class ZenohIO(LoopIO):
 
         self.latched = LatchedStatus(node, config.name, config.clock)   # `ballplate status`; counters: run()
         self._cmd_lock = threading.Lock()
-        self._latest: msgs.JointCommand | None = None
+        self._commands: list[msgs.JointCommand] = []   # received, not yet applied (a frame exchange: several)
         node.subscribe(keys.JOINT_COMMAND, self._on_command)
         self.master = None
         self._had_participants = False
@@ -84,7 +92,13 @@ class ZenohIO(LoopIO):
 
     def _on_command(self, ev: Any) -> None:   # Zenoh thread
         with self._cmd_lock:
-            self._latest = ev.msg
+            self._commands.append(ev.msg)
+            if len(self._commands) > 256:     # nobody takes them (a hold): keep the newest
+                del self._commands[:-64]
+
+    def discard_commands(self) -> None:
+        with self._cmd_lock:
+            self._commands.clear()
 
     def bus_fault(self) -> str | None:
         if not self.node.router_ok:
@@ -144,12 +158,22 @@ class ZenohIO(LoopIO):
                 raise TimeoutError(f"nodes did not come up within {timeout:.0f} s: {', '.join(sorted(missing))}")
             self._stop.wait(0.1)
 
-    def tick(self, seq: int, t: float, period: float) -> None:
+    def tick(self, seq: int, t: float, period: float, stage: msgs.TickStage = "all",
+             stamps: list[float] | None = None) -> float | None:
         if self.master is not None:
-            self.master.tick(seq, t, period)
+            return self.master.tick(seq, t, period, stage, stamps)
+        return None
 
-    def latest_command(self) -> msgs.JointCommand | None:
-        """The newest command (one per period is applied; older ones are superseded, as on a real servo bus)."""
+    def latest_command(self, upto: float | None = None) -> msgs.JointCommand | None:
+        """The newest command (one per period is applied; older ones are superseded, as on a real servo bus).
+        ``upto`` (lockstep): the newest stamped at or before it; the ones stamped later are kept for their own
+        periods (a frame exchange brings the commands of several periods at once)."""
         with self._cmd_lock:
-            cmd, self._latest = self._latest, None
-        return cmd
+            if upto is None:
+                cmd = self._commands[-1] if self._commands else None
+                self._commands.clear()
+                return cmd
+            cmd = None
+            while self._commands and self._commands[0].stamp <= upto + 1e-9:
+                cmd = self._commands.pop(0)
+            return cmd

@@ -282,6 +282,7 @@ class RobotLoop:
             log.warning("bus back at t=%.3f (%.1f s of wall time in the safe state): resuming",
                         self.driver.now(), time.time() - self._safe["wall"])
             self._safe = None
+            self.io.discard_commands()      # computed before the outage (a frame exchange's later periods)
             self._set_node_state("active", "bus back")
         return self._safe is not None
 
@@ -325,7 +326,8 @@ class RobotLoop:
         if self._hold_q is not None:
             d.write(self._hold_q, None)
             return
-        cmd = self.io.latest_command()
+        # lockstep: the command of this period (a frame exchange brought those of the periods after it too)
+        cmd = self.io.latest_command(self.driver.now() if self.cfg.clock == "lockstep" else None)
         if cmd is None:
             d.check_watchdog()       # commands stopped: the driver holds after its command_timeout
             return
@@ -349,17 +351,45 @@ class RobotLoop:
         gc_step()   # the period's outputs are out: a paced collection here delays nothing
 
     def _run_lockstep(self) -> None:
-        k = 0
+        """One period at a time; the clock (``ballplate_runtime.lockstep``) every period (``period``) or once
+        per exchange (``frame``: sense, then act with the periods up to the next exchange)."""
+        k, seq, next_exchange = 0, 0, 0
+        per_period = self.cfg.lockstep_exchange == "period"
         while not self._done():
             if self._check_bus() and self._paused_in_safe_state():
                 continue
             self._publish_state(k)
             if self._safe is None:          # no clock without the bus: the robot steps itself while leveling
-                self.io.tick(k, self.driver.now(), self.cfg.period)
+                t = self.driver.now()
+                if per_period:
+                    self.io.tick(k, t, self.cfg.period)
+                elif k >= next_exchange:
+                    wake = self.io.tick(seq, t, self.cfg.period, "sense")
+                    stamps = self._exchange_periods(wake)
+                    self.io.tick(seq + 1, t, self.cfg.period, "act", stamps)
+                    seq += 2
+                    next_exchange = k + len(stamps)
+                    self.stats.exchanges += 1
             self._apply_command()
             self._advance()
             k += 1
             self.stats.periods = k
+
+    def _exchange_periods(self, wake: float | None) -> list[float]:
+        """The driver times of this exchange's periods: from now up to (not including) the first period at
+        which a stereo pair may be published or a participant asked to be woken, at most
+        ``lockstep_max_periods``. A driver that cannot say when it captures next gets one period."""
+        d = self.driver
+        nxt = d.next_capture_time()
+        if nxt is None:
+            return d.period_times(1, self.cfg.period)
+        events = [nxt if self.image_link is None else self.image_link.earliest_publication(nxt)]
+        if wake is not None:
+            events.append(wake)
+        due = min(events)
+        times = d.period_times(self.cfg.lockstep_max_periods + 1, self.cfg.period)
+        n = next((i for i in range(1, len(times)) if times[i] >= due - 1e-9), len(times) - 1)
+        return times[:n]
 
     def _nominal(self, k: int) -> float:
         """Realtime: the monotonic time at which period ``k`` is due, i.e. the instant the simulated state of

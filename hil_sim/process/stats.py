@@ -17,6 +17,7 @@ class LoopStats:
     commands: int = 0
     refused: int = 0
     stalls: int = 0
+    exchanges: int = 0            # lockstep frame exchanges (sense + act) run
     wall_time: float = 0.0
     sim_time: float = 0.0
     step_time: float = 0.0        # wall s inside driver.step (physics)

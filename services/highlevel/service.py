@@ -150,6 +150,13 @@ class HighLevelService:
         wait = self.cfg.frame_period * (1.5 if self.last_frame_had_images else 1.0)
         return wait + (REALTIME_IMAGE_LATENCY if self.clock is None else 0.0)
 
+    def lockstep_wake(self, now: float, period: float) -> float:
+        """A sense ack's ``wake``: the time a frame without images falls due (the next period until a first
+        frame ran); stereo pairs wake us anyway, the robot knows when it publishes them."""
+        if self.last_frame is None:
+            return now + period
+        return self.last_frame + self._blackout_wait()
+
     def frame_due_without_images(self, now: float) -> bool:
         if self.last_frame is None:
             return True
@@ -217,6 +224,9 @@ class HighLevelService:
         elif name == keys.CLOCK_TICK.name and self.clock is not None:
             if not self.guard.accept(ev.msg):
                 return
+            if ev.msg.stage == "act":          # the servo's stage of the exchange: nothing to do here
+                self.clock.ack(ev.msg)
+                return
             t = ev.msg.stamp
             due = [s for s in self.images if s <= t + 1e-9]   # the robot published these before the tick
             img = self.images[max(due)] if due else None
@@ -226,7 +236,7 @@ class HighLevelService:
                 self.frame(img, t)
             elif self.frame_due_without_images(t):
                 self.frame(None, t)
-            self.clock.ack(ev.msg)
+            self.clock.ack(ev.msg, wake=self.lockstep_wake(t, ev.msg.period))
 
     def run(self, stop: threading.Event) -> None:
         if self.cfg.calibration is None:

@@ -7,7 +7,8 @@ velocity limits, and command joint positions with a velocity feed-forward. A wat
 smoothly and holds it when the high level falls silent.
 
 :class:`ServoCore` is the logic without a bus (unit-testable); :func:`run` puts it on Zenoh, either as a
-lockstep participant (a step per ``ClockTick``) or on its own absolute-deadline timer (realtime).
+lockstep participant (a step per control period of each ``ClockTick`` it works at: one for a per-period tick, the
+exchange's periods for a frame exchange's ``act`` tick) or on its own absolute-deadline timer (realtime).
 """
 from __future__ import annotations
 
@@ -380,7 +381,9 @@ class ServoService:
             self.on_router(bool(ev.msg))
         elif ev.key_name == keys.CLOCK_TICK.name and self.clock is not None:
             if self.ticks_guard.accept(ev.msg):
-                self.tick(ev.msg.stamp)
+                if ev.msg.stage != "sense":          # a sense tick is the high level's: acked at once
+                    for t in ev.msg.periods():       # act: every control period up to the next exchange
+                        self.tick(t)
                 self.clock.ack(ev.msg)
 
     def on_router(self, ok: bool) -> None:

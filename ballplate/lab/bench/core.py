@@ -78,6 +78,8 @@ def run_bench(quick: bool = False, runs_dir: str | Path | None = None,
                                                                                 plan.vision_detection))
     if "highlevel_frame_ms" in want:
         result["highlevel_frame_ms"] = figure("high-level frame", lambda: highlevel_frame_ms(plan.highlevel_frames))
+        result["highlevel_frame_ms"]["marked"] = figure(   # run's default ball: its dots are read every frame
+            "high-level frame (marked ball)", lambda: highlevel_frame_ms(plan.highlevel_frames, ball="marked"))
     if "plan_ms" in want:
         result["plan_ms"] = figure("plan", lambda: plan_ms(plan.plans))
     if "kinematic_step_ms" in want:

@@ -9,8 +9,8 @@ from .processes import free_endpoint, spawn_helper, stop_processes
 from .samples import stats
 
 
-def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int = 0, opencv_threads: int = 1
-                       ) -> dict:
+def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int = 0, opencv_threads: int = 1,
+                       ball: str = "plain") -> dict:
     """ms per high-level frame (``HighLevel.on_frame``: vision, filter, phase machine, control, allocation,
     plus encoding and ``put`` of its setpoint, estimate and status on a Zenoh session connected to a router
     in another process), offline on rendered views of ``scenario`` as the launcher configures it.
@@ -22,6 +22,8 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
     stack. ``wall`` is ``perf_counter`` per frame, ``cpu`` ``process_time`` (all threads of this process: an
     OpenCV pool spinning shows there); ``by_phase`` the wall medians per phase the frame started in.
     ``opencv_threads``: OpenCV's thread count meanwhile (1, as the high-level process sets it; restored after).
+    ``ball``: ``plain`` (position vision and odometry) or ``marked`` (``run``'s default: its coded dots are read
+    for the orientation every frame too).
     No run directory: estimates.csv and checkpoints (file I/O) are not part of the figure."""
     import cv2
     import zenoh
@@ -36,11 +38,14 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
     from services.highlevel.config import HighLevelConfig
     from services.highlevel.service import HighLevel
 
-    run = RunConfig.build(scenario, seed=seed)
+    run = RunConfig.build(scenario, seed=seed, ball=ball)
     cfg = HighLevelConfig.from_dict({**run.highlevel_config(""), "clock": "lockstep", "run_dir": ""})
     station = StationConfig()
     calib = station.stereo_rig().build()
-    renderer = StereoRenderer(calib, seed=seed)
+    from hil_sim.renderer import Appearance
+
+    renderer = StereoRenderer(calib, seed=seed,
+                              appearance=Appearance(marker_pattern="coded") if ball == "marked" else None)
     core = HighLevel(cfg)
     if not core.set_calibration(calib.to_msg()):
         raise RuntimeError("the high level refused the rig's calibration")
@@ -49,7 +54,7 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
     rho = cfg.params.rho
     period = cfg.frame_period
     q = np.asarray(station.home_q, float)
-    ball = np.array([*run.start, rho])                 # plate frame
+    ball_p = np.array([*run.start, rho])               # the ball centre, plate frame
     vel = np.zeros(2)
     R_pb = np.asarray(run.initial_rotation, float).reshape(3, 3)   # ball body -> plate
     tilt = (0.0, 0.0)
@@ -73,12 +78,12 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
             mnv = core.maneuver
             if mnv is not None and core.phase not in ("acquiring", "planning", "stopped"):
                 p, v, _ = mnv.reference.sample(max(0.0, stamp - mnv.t0))
-                ball[:2], vel = p, v
+                ball_p[:2], vel = p, v
             else:
                 vel = np.zeros(2)
             # rolling without slipping on the plate: body angular velocity (-vy, vx, 0) / rho (plate frame)
             R_pb = rotation_exp(np.array([-vel[1], vel[0], 0.0]) * (period / rho)) @ R_pb
-            left, right = renderer.render(T, T[:3, :3] @ ball + T[:3, 3], T[:3, :3] @ R_pb)
+            left, right = renderer.render(T, T[:3, :3] @ ball_p + T[:3, 3], T[:3, :3] @ R_pb)
             img = m.StereoImagePair(stamp=stamp, width=calib.left.width, height=calib.left.height,
                                     left=left.tobytes(), right=right.tobytes())
             js = m.JointState(stamp=stamp, name=names, position=[float(x) for x in q], velocity=[0.0] * len(q),
@@ -111,6 +116,6 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
         sel = [w for w, p in zip(wall, phases) if p == ph]
         by_phase[ph] = {"n": len(sel), "median": float(np.median(sel))}
     out = {"wall": stats(wall), "cpu": stats(cpu), "by_phase": by_phase, "scenario": scenario,
-           "final_phase": core.phase, "image": f"{calib.left.width}x{calib.left.height}",
+           "final_phase": core.phase, "image": f"{calib.left.width}x{calib.left.height}", "ball": ball,
            "opencv_threads": opencv_threads}
     return out

@@ -26,6 +26,13 @@ def _figure(r: dict, key: str, label: str, parts: Callable[[Any], list[tuple[str
     return [f"{name}: {_fmt_stats(v)}" for name, v in parts(fig)]
 
 
+def _marked_wall(fig: Any) -> Any:
+    """The marked-ball frame's wall stats, or its error (a dict with ``error``), or "not measured"."""
+    if isinstance(fig, dict):
+        return fig if "error" in fig else fig.get("wall")
+    return "not measured"
+
+
 def summary_lines(r: dict) -> list[str]:
     m = r.get("machine", {})
     la = r.get("load_average", {})
@@ -49,7 +56,8 @@ def summary_lines(r: dict) -> list[str]:
     lines += _figure(r, "vision_ms_per_stereo_pair", "vision [ms/pair]", lambda v: [
         ("vision tracking [ms/pair]", v.get("tracking")), ("vision detection [ms/pair]", v.get("detection"))])
     lines += _figure(r, "highlevel_frame_ms", "high-level frame [ms]", lambda h: [
-        ("high-level frame wall [ms]", h.get("wall")), ("high-level frame cpu [ms]", h.get("cpu"))])
+        ("high-level frame wall [ms]", h.get("wall")), ("high-level frame cpu [ms]", h.get("cpu")),
+        ("high-level frame wall, marked ball [ms]", _marked_wall(h.get("marked")))])
     lines += _figure(r, "e2e_latency_ms", "e2e capture -> servo [ms]", lambda v: [("e2e capture -> servo [ms]", v)])
     for drv, d in (r.get("lockstep_rtf") or {}).items():
         if isinstance(d, dict):

@@ -221,8 +221,9 @@ class FaultInjector:
                 self._withdraw()
                 self._stop.wait()     # stay alive: see close()
                 return
+            # wake: a frame exchange must reach the next fault's time exactly
             self._ack.put(msgs.ClockAck(stamp=tick.stamp, seq=tick.seq, participant=NAME,
-                                        incarnation=self.incarnation))
+                                        incarnation=self.incarnation, wake=self._pending[0][0]))
 
     def _realtime_loop(self) -> None:
         while not self._stop.is_set() and self._pending:
