@@ -22,7 +22,7 @@ class BenchPlan:
     lockstep_wall_s: float = 70.0      # wall cap per lockstep run
     under_load_s: float = 40.0         # cap of simulated s of the realtime run under load (ends when done)
     under_load_wall_s: float = 70.0    # its wall cap
-    budget_s: float = 390.0
+    budget_s: float = 460.0
     # campaign_trials_per_hour (only with --only: minutes of wall): this many `ballplate campaign` trials
     # (--realism paper, shortest, IPBC, pybullet) with each worker count; duration None: whole trials
     campaign_trials: int = 4
@@ -34,5 +34,5 @@ class BenchPlan:
 FULL = BenchPlan()
 QUICK = BenchPlan(rtt_small=300, rtt_image=30, render=30, vision_tracking=30, vision_detection=8,
                   highlevel_frames=60, plans=5, driver_steps=100, realtime_s=6.0, realtime_wall_s=19.0, lockstep_s=2.5,
-                  lockstep_wall_s=16.0, under_load_s=5.0, under_load_wall_s=16.0, budget_s=80.0,
+                  lockstep_wall_s=16.0, under_load_s=5.0, under_load_wall_s=16.0, budget_s=100.0,
                   campaign_trials=2, campaign_duration=2.0, campaign_wall_s=600.0)

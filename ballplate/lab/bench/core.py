@@ -117,14 +117,18 @@ def run_bench(quick: bool = False, runs_dir: str | Path | None = None,
             rtf: dict[str, Any] = {"scenario": "paper-test-1", "clock": "lockstep", "recording": True}
             cpu: dict[str, Any] = {"scenario": "paper-test-1", "clock": "lockstep", "recording": True,
                                    "unit": "ms of CPU (user + system) per simulated s, per process"}
-            for i, driver in enumerate(("pybullet", "kinematic")):
-                wall = min(plan.lockstep_wall_s, remaining((1 - i) * plan.lockstep_wall_s + 8 + load_reserve))
+            # the plain ball on both drivers, and run's default (the marked ball, its dots read every frame)
+            runs = (("pybullet", "pybullet", "plain"), ("kinematic", "kinematic", "plain"),
+                    ("pybullet_marked", "pybullet", "marked"))
+            for i, (name, driver, ball) in enumerate(runs):
+                later = len(runs) - 1 - i
+                wall = min(plan.lockstep_wall_s, remaining(later * plan.lockstep_wall_s + 8 + load_reserve))
                 if wall < 8:
-                    rtf[driver] = error_figure(f"skipped: the bench's {plan.budget_s:.0f} s budget is used up")
+                    rtf[name] = error_figure(f"skipped: the bench's {plan.budget_s:.0f} s budget is used up")
                 else:
-                    rtf[driver] = figure(f"lockstep rtf and cpu ({driver})",
-                                         lambda: lockstep_rtf(driver, plan.lockstep_s, base, wall))
-                cpu[driver] = rtf[driver].pop("cpu_ms_per_sim_s", None) or rtf[driver]
+                    rtf[name] = figure(f"lockstep rtf and cpu ({driver}, {ball} ball)",
+                                       lambda: lockstep_rtf(driver, plan.lockstep_s, base, wall, ball=ball))
+                cpu[name] = rtf[name].pop("cpu_ms_per_sim_s", None) or rtf[name]
             result["lockstep_rtf"] = rtf
             result["cpu_ms_per_sim_s"] = cpu
         if want_load:

@@ -10,11 +10,12 @@ from .samples import error_figure
 from .stack_runs import run_stack
 
 
-def lockstep_rtf(driver: str, duration: float, runs_dir: Path, wall_budget: float) -> dict:
-    """Simulated s per wall s of the robot loop (first to last stereo pair) in a lockstep paper-test-1 run."""
-    run = run_stack(f"lockstep-{driver}", "paper-test-1", {"clock": "lockstep", "driver": driver,
-                                                          "duration": duration}, ("robot",), runs_dir, wall_budget,
-                    sample_cpu=True)
+def lockstep_rtf(driver: str, duration: float, runs_dir: Path, wall_budget: float, ball: str = "plain") -> dict:
+    """Simulated s per wall s of the robot loop (first to last stereo pair) in a lockstep paper-test-1 run
+    (``ball``: ``plain``, or ``marked``, whose dots the high level reads every frame: ``run``'s default)."""
+    run = run_stack(f"lockstep-{driver}-{ball}", "paper-test-1", {"clock": "lockstep", "driver": driver,
+                                                                 "duration": duration, "ball": ball},
+                    ("robot",), runs_dir, wall_budget, sample_cpu=True)
     robot = run.timing("robot")
     desc = run.describe()
     if not robot or len(robot.get("frames", [])) < 2:
@@ -23,7 +24,8 @@ def lockstep_rtf(driver: str, duration: float, runs_dir: Path, wall_budget: floa
     f = robot["frames"]
     sim = f[-1][0] - f[0][0]
     wall = f[-1][1] - f[0][1]
-    out = {"rtf": sim / wall if wall > 0 else None, "sim_s": sim, "wall_s": wall, "stereo_pairs": len(f)}
+    out = {"rtf": sim / wall if wall > 0 else None, "sim_s": sim, "wall_s": wall, "stereo_pairs": len(f),
+           "ball": ball}
     lw, ls = run.outcome.get("launcher_wall_s"), run.outcome.get("sim_s")
     if lw and ls:
         out["rtf_including_startup_and_teardown"] = ls / lw
