@@ -267,3 +267,18 @@ def test_cpu_figure_interpolates_and_handles_a_process_that_ends_early():
     assert f["launcher_threads"] == {"rx": pytest.approx(100.0)} and f["total"] == pytest.approx(500.0)
     g = bench.cpu_figure(s, (0.0, 1.5), sim_s=1.5, sim_at=lambda t: t)      # its own part of the window
     assert g["robot"] == pytest.approx(200.0) and g["total"] == pytest.approx(700.0)
+
+
+def test_realtime_priority_reaches_the_servo_the_robot_and_below_them_the_high_level():
+    from ballplate.commands.bench import _realtime_overrides
+    from services.highlevel.config import HighLevelConfig
+
+    o = _realtime_overrides(50, "1")
+    assert o == {"servo": {"realtime_priority": 50, "cpu_affinity": [1]},
+                 "robot": {"realtime_priority": 50, "cpu_affinity": [1]},
+                 "high-level": {"realtime_priority": 40, "cpu_affinity": [1]}}
+    assert _realtime_overrides(5, None)["high-level"] == {"realtime_priority": 1}
+    assert _realtime_overrides(0, None) is None
+    assert HighLevelConfig.from_dict(o["high-level"]).realtime_priority == 40   # the high level takes the keys
+    with pytest.raises(Exception, match=r"realtime_priority must be in \[0, 99\]"):
+        HighLevelConfig.from_dict({"realtime_priority": 120})

@@ -28,10 +28,11 @@ def register(sub) -> None:
                    help="comma-separated figures to measure (default: all but campaign_trials_per_hour, which "
                         "takes many minutes): " + ",".join(_figures()))
     p.add_argument("--realtime-priority", metavar="N", type=int, default=0,
-                   help="realtime runs: the servo and the robot loop under SCHED_FIFO priority N (1-99; needs "
-                        "root or CAP_SYS_NICE, else they log it and run normally); default 0: off")
+                   help="realtime runs: the servo and the robot loop under SCHED_FIFO priority N, the high level's "
+                        "frame loop at N-10 (at least 1) (1-99; needs root or CAP_SYS_NICE, else they log it and "
+                        "run normally); default 0: off")
     p.add_argument("--cpus", metavar="LIST",
-                   help="realtime runs: pin the servo and the robot to these CPUs (e.g. 1 or 0,1)")
+                   help="realtime runs: pin the servo, the robot and the high level to these CPUs (e.g. 1 or 0,1)")
     p.set_defaults(func=run)
 
 
@@ -81,7 +82,12 @@ def _realtime_overrides(priority: int, cpus: str | None) -> dict | None:
             raise UserError(f"--cpus {cpus}: not a comma-separated list of CPU numbers") from None
         if not extra["cpu_affinity"] or min(extra["cpu_affinity"]) < 0:
             raise UserError(f"--cpus {cpus}: not a comma-separated list of CPU numbers")
-    return {"servo": dict(extra), "robot": dict(extra)} if extra else None
+    if not extra:
+        return None
+    out = {"servo": dict(extra), "robot": dict(extra), "high-level": dict(extra)}
+    if priority:   # the high level consumes what the robot and the servo produce: below them
+        out["high-level"]["realtime_priority"] = max(1, priority - 10)
+    return out
 
 
 def run(args) -> int:

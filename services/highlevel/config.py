@@ -97,6 +97,9 @@ class HighLevelConfig:
     timing_log: str = ""                  # bench: at exit, write per-frame times (time.monotonic) to this JSON
                                           # file: image stamp, frame start, setpoint published, its seq ("": off)
     stats_file: str = ""                  # at exit, write rejection counters here (ballplate_runtime.stats; "": off)
+    realtime_priority: int = 0            # realtime: the frame loop under SCHED_FIFO at this priority (1-99; 0:
+                                          # off); below the servo's and the robot's, as their consumer
+    cpu_affinity: tuple[int, ...] | None = None   # realtime: pin the process to these CPUs (None: off)
     max_stamp_lead: float = 0.5           # s: images and joint states stamped further ahead of the clock
                                           # (lockstep: the tick; realtime: the monotonic clock) are rejected
     # ---- standalone (a container without the launcher): the service itself ends the run
@@ -140,6 +143,8 @@ class HighLevelConfig:
         if not (math.isfinite(self.nudge_limit) and 0.0 <= self.nudge_limit <= 0.02):
             raise ConfigError(f"nudge_limit must be in [0, 0.02] m (got {self.nudge_limit})")
         positive("max_stamp_lead", self.max_stamp_lead)
+        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
+            raise ConfigError(f"realtime_priority must be in [0, 99] (got {self.realtime_priority})")
         bus_from_dict(self.bus)   # the bus section too, now (one line), not when the session opens
         if self.calibration is not None:
             self.calibration_msg()

@@ -20,7 +20,7 @@ from ballplate_runtime.lockstep import LockstepParticipant
 from ballplate_runtime.status import LatchedStatus
 from ballplate_common import keys
 from ballplate_common import messages as msgs
-from ballplate_runtime.realtime import end_gc, gc_step, pace_gc, single_thread_opencv
+from ballplate_runtime.realtime import apply_scheduling, end_gc, gc_step, pace_gc, single_thread_opencv
 from ballplate_runtime.tick_guard import TickGuard
 from ballplate_runtime.timing_log import TimingLog
 
@@ -310,6 +310,8 @@ def run(config: HighLevelConfig) -> int:
     with service_node(config.name, config.bus_config(), log) as (node, stop):
         single_thread_opencv(log)
         service = HighLevelService(config, node)
+        apply_scheduling(log, "high-level", priority=config.realtime_priority, cpus=config.cpu_affinity,
+                         clock=config.clock)
         pace_gc(log, every=50, full_every=50 * 60)   # frames come at 50 Hz: ~1 s and ~1 min
         try:
             log.info("high level up (%s, %s%s, run dir %s)", config.clock, config.controller,
