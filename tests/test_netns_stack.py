@@ -180,7 +180,9 @@ def test_test1_with_10ms_delay_to_the_high_level(runs_dir):
     assert px["connections"] >= 1, px
     assert px["bytes_down"] >= net["image_bytes"], (px, net["image_bytes"])
     # lower bound, not a deadline: each lockstep tick waits for the high level's ack, which crosses the proxy
-    # twice (tick in, ack out), so the run cannot take less than periods x 2 x delay
-    periods = net["robot"]["periods"]
-    assert net["launcher_wall_time"] >= periods * 2 * DELAY_MS / 1000.0, (net["launcher_wall_time"], periods)
+    # twice (tick in, ack out), so the run cannot take less than ticks x 2 x delay (a frame exchange is two
+    # ticks, a sense and an act, both acked by the high level)
+    ticks = 2 * net["robot"]["exchanges"]
+    assert ticks >= net["robot"]["periods"] / 4 * 2 * 0.9, net["robot"]
+    assert net["launcher_wall_time"] >= ticks * 2 * DELAY_MS / 1000.0, (net["launcher_wall_time"], ticks)
     _check_same_as_baseline("delay10")

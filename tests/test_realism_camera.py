@@ -304,7 +304,7 @@ class _Recorder(LoopIO):
         self.digests: list[str] = []
         self.t = 0.0
 
-    def tick(self, seq: int, t: float, period: float) -> None:
+    def tick(self, seq: int, t: float, period: float, stage: str = "all", stamps=None) -> None:
         self.t = t + period        # images of the next period are published at this driver time
 
     def images(self, msg) -> None:
@@ -313,7 +313,10 @@ class _Recorder(LoopIO):
 
 
 def _run_lockstep(realism: dict[str, float], duration: float = 1.0):
-    cfg = RobotProcessConfig(driver="kinematic", duration=duration, seed=SEED, realism=realism)
+    # a tick every period tells the recorder each period's time (the frame exchange's pairs land on the same
+    # periods: tests/test_lockstep_exchange.py)
+    cfg = RobotProcessConfig(driver="kinematic", duration=duration, seed=SEED, realism=realism,
+                             lockstep_exchange="period")
     io = _Recorder()
     loop = RobotLoop(cfg.make_driver(), cfg, io)
     assert loop.run() == 0

@@ -77,9 +77,18 @@ def pack_dir(path: Path) -> bytes:
 
 
 def unpack_dir(data: bytes, dest: Path) -> None:
+    """Unpack a trial's records (from another host) into ``dest``: regular files and folders inside it only."""
     dest.mkdir(parents=True, exist_ok=True)
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
-        tar.extractall(dest, filter="data")
+        if hasattr(tarfile, "data_filter"):   # Python >= 3.11.4 (and the 3.8-3.10 backports)
+            tar.extractall(dest, filter="data")
+            return
+        root = Path(dest).resolve()
+        for member in tar.getmembers():       # the data filter's main rules, by hand
+            target = (root / member.name).resolve()
+            if not (member.isfile() or member.isdir()) or (target != root and root not in target.parents):
+                raise ValueError(f"trial records: refusing {member.name!r} (not a plain file inside the folder)")
+        tar.extractall(dest)
 
 
 def _exec_with_pdeathsig(argv: list[str]) -> list[str]:

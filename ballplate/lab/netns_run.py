@@ -91,7 +91,12 @@ def _robot_stats(run_dir: Path) -> dict[str, Any]:
         pass
     if m is None:
         return {}
-    return {"sim_time": float(m[1]), "periods": int(m[2]), "frames": int(m[3]), "realtime_factor": float(m[4])}
+    out = {"sim_time": float(m[1]), "periods": int(m[2]), "frames": int(m[3]), "realtime_factor": float(m[4])}
+    try:   # the lockstep frame exchanges it ran (its stats file)
+        out["exchanges"] = int(json.loads((run_dir / "stats" / "robot.json").read_text()).get("exchanges", 0))
+    except (OSError, ValueError, TypeError):
+        pass
+    return out
 
 
 def _proxy_stats(path: Path) -> dict[str, Any]:
