@@ -12,8 +12,12 @@ The file (docs/RECORDING.md says why these choices):
 * one MCAP channel per concrete key expression (topic = the key, e.g. ``ballplate/robot/joint_state``), message
   encoding ``json``, schema encoding ``jsonschema``; the schema's name is the message's wire tag (``JointState/1``:
   name and version), its data the msgspec JSON Schema of that struct (what Foxglove reads). JSON holds every
-  float exactly (shortest round-trip repr) and bytes as base64, so a recorded message decodes to the very struct
-  that was on the wire (``msgspec.json.decode(data, type=cls)``; re-encoded to msgpack it is bit-identical);
+  float exactly (shortest round-trip repr), so a recorded message decodes to the very struct that was on the
+  wire (``msgspec.json.decode(data, type=cls)``; re-encoded to msgpack it is bit-identical). Stereo pairs are
+  the exception (format 2): their channel's message encoding is ``msgpack`` and each message is the payload
+  exactly as it travelled (``messages.decode(cls, data)``): as JSON their pixels were base64, which cost the
+  recorder a JSON encoding and zstd a pass over a third more bytes that compress worse (7 pairs: 23.5 ms and
+  3.15 MB against 13.5 ms and 2.21 MB); they are viewed through the JPEG channels below anyway;
 * ``publish_time`` = the message's own ``stamp`` (the bus clock), ``sequence`` = its ``seq``, ``log_time`` =
   the lockstep tick current when it arrived (the stamp of the latest ``clock/tick`` seen, ns; realtime runs:
   the monotonic clock at arrival). The robot publishes its state for t_k *before* tick k, so it is logged in
@@ -55,7 +59,8 @@ from ballplate_runtime.bus import Node
 
 log = logging.getLogger("ballplate.bus_record")
 
-FORMAT = "ballplate-bus-mcap/1"
+FORMAT = "ballplate-bus-mcap/2"
+READABLE_FORMATS = ("ballplate-bus-mcap/1", FORMAT)   # /1: stereo pairs as JSON too
 FILE_NAME = "bus.mcap"
 INVALID_SCHEMA = "ballplate.InvalidPayload/1"
 LIVELINESS_SCHEMA = "ballplate.Liveliness/1"
@@ -240,11 +245,12 @@ class BusRecorder:
                 name=name, encoding="jsonschema", data=json.dumps(schema).encode())
         return sid
 
-    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any], meta: dict[str, str]) -> int:
+    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any], meta: dict[str, str],
+                 encoding: str = "json") -> int:
         cid = self._channels.get((topic, schema_name))
         if cid is None:
             cid = self._channels[(topic, schema_name)] = self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=self._schema(schema_name, schema), metadata=meta)
+                topic=topic, message_encoding=encoding, schema_id=self._schema(schema_name, schema), metadata=meta)
         return cid
 
     def _meta(self, spec: keys.KeySpec | None, schema_name: str) -> dict[str, str]:
@@ -327,9 +333,11 @@ class BusRecorder:
             self.images_skipped += 1
             return
         tag = msg.schema_name()
-        cid = self._channel(key, tag, message_json_schema(type(msg)), self._meta(spec, tag))
-        self._writer.add_message(cid, self._log_time(arrival), self._json.encode(msg), _ns(msg.stamp),
-                                 msg.seq & 0xFFFFFFFF)
+        wire = isinstance(msg, msgs.StereoImagePair)   # the payload as it travelled (module docstring)
+        cid = self._channel(key, tag, message_json_schema(type(msg)), self._meta(spec, tag),
+                            "msgpack" if wire else "json")
+        self._writer.add_message(cid, self._log_time(arrival), bytes(data) if wire else self._json.encode(msg),
+                                 _ns(msg.stamp), msg.seq & 0xFFFFFFFF)
         self.written[name] += 1
         self.first_stamp = msg.stamp if self.first_stamp is None else min(self.first_stamp, msg.stamp)
         self.last_stamp = msg.stamp if self.last_stamp is None else max(self.last_stamp, msg.stamp)

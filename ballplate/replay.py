@@ -35,7 +35,7 @@ from ballplate_common import keys
 from ballplate_common import messages as msgs
 from ballplate_runtime.bus import BusConfig, Event, Rejections
 
-from .bus_record import FILE_NAME, FORMAT, INVALID_SCHEMA, LIVELINESS_SCHEMA
+from .bus_record import FILE_NAME, FORMAT, INVALID_SCHEMA, LIVELINESS_SCHEMA, READABLE_FORMATS
 
 log = logging.getLogger("ballplate.replay")
 
@@ -184,12 +184,17 @@ def open_recording(run_dir: str | Path) -> Recording:
     except Exception as exc:
         raise ReplayError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {str(exc)[:120]})") from None
     head = meta.get("ballplate.bus")
-    if head is None or head.get("format") != FORMAT:
+    if head is None or head.get("format") not in READABLE_FORMATS:
         raise ReplayError(f"{path}: not a ballplate bus recording ({FORMAT})")
     return Recording(path, meta, head.get("namespace", "ballplate"), head.get("clock", ""))
 
 
 _json_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def _decoded(cls: type[msgs.Message], data: bytes, encoding: str) -> msgs.Message:
+    """A recorded message as its struct: JSON, or (stereo pairs, format 2) the wire's msgpack as it travelled."""
+    return msgs.decode(cls, data) if encoding == "msgpack" else _from_json(cls, data)
 
 
 def _from_json(cls: type[msgs.Message], data: bytes) -> msgs.Message:
@@ -399,12 +404,12 @@ def replay(run_dir: str | Path, node: str = "high-level", params: dict[str, Any]
             cls = _schema_class(sname)
             if topic in own or topic == ack_key:
                 if cls is not None:
-                    msg = _from_json(cls, message.data)
+                    msg = _decoded(cls, message.data, channel.message_encoding)
                     tick = (ticks.get(message.log_time, -1), message.log_time / 1e9)
                     recorded.setdefault(topic, []).append((tick, msg))
                 continue
             if cls is msgs.ClockTick:
-                tk = _from_json(msgs.ClockTick, message.data)
+                tk = _decoded(msgs.ClockTick, message.data, channel.message_encoding)
                 ticks[int(round(tk.stamp * 1e9))] = tk.seq   # = the log_time the tap gives its window
             routes = rnode.route(topic, tokens=False)
             if not routes:
@@ -417,7 +422,7 @@ def replay(run_dir: str | Path, node: str = "high-level", params: dict[str, Any]
                     rnode.rejections.add(spec.name, f"not a {spec.schema.schema_name() if spec.schema else '?'}")
                     continue
                 try:   # the bus's own decode and validation, on the wire bytes
-                    msg = msgs.decode(cls, msgs.encode(_from_json(cls, message.data)))
+                    msg = msgs.decode(cls, msgs.encode(_decoded(cls, message.data, channel.message_encoding)))
                 except msgs.MessageError as exc:
                     rnode.rejections.add(spec.name, str(exc))
                     continue

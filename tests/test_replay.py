@@ -63,7 +63,9 @@ def test_every_key_is_recorded_with_its_schema_and_version(run_dir, bus):
             continue
         spec = bus_record.KeyMatcher(NS)(channel.topic)
         assert spec is not None, f"{channel.topic} is not a key of the table"
-        assert channel.message_encoding == "json" and schema.encoding == "jsonschema", channel.topic
+        # stereo pairs as they travelled (msgpack, format 2), everything else as JSON
+        wire = "msgpack" if spec.schema is msgs.StereoImagePair else "json"
+        assert channel.message_encoding == wire and schema.encoding == "jsonschema", channel.topic
         name = bus_record.LIVELINESS_SCHEMA if spec.schema is None else spec.schema.schema_name()
         assert schema.name == name, (channel.topic, schema.name)
         assert channel.metadata["schema"] + "/" + channel.metadata["version"] == name
@@ -93,7 +95,11 @@ def test_messages_decode_to_their_structs_with_stamps_and_ticks(bus):
         cls = next((c for c in msgs.ALL_MESSAGES if c.schema_name() == schema.name), None)
         if cls is None:
             continue
-        msg = msgs.decode(cls, msgs.encode(msgspec.json.decode(m.data, type=cls)))
+        if channel.message_encoding == "msgpack":        # the wire payload itself
+            msg = msgs.decode(cls, m.data)
+            assert msgs.encode(msg) == m.data
+        else:
+            msg = msgs.decode(cls, msgs.encode(msgspec.json.decode(m.data, type=cls)))
         n_typed += 1
         assert m.publish_time == round(msg.stamp * 1e9) and m.sequence == msg.seq
         if cls is msgs.ClockTick:

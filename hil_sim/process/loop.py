@@ -11,7 +11,9 @@ queryable; ``robot_lifecycle`` (the driver's state) and ``lifecycle/<node>`` (th
 Clocks:
 
 * ``lockstep``: :class:`ballplate_runtime.lockstep.LockstepMaster` ticks after the state for t_k is out and waits for
-  every live participant's ack (the required ones must register first, within ``participant_timeout``).
+  every live participant's ack (the required ones must register first, within ``participant_timeout``): once
+  per camera frame, a ``sense`` tick then an ``act`` tick carrying the periods up to the next exchange
+  (``lockstep_exchange = "frame"``, :meth:`RobotLoop._exchange_periods`), or once per period (``"period"``).
 * ``realtime``: absolute-deadline pacing to the wall clock. Every sample (joint state, images, ground truth,
   calibration, lifecycle) is stamped with the monotonic clock (``time.monotonic()``, system-wide on Linux) of
   the instant it was captured, so that services compare stamps with their own clock; the simulated driver keeps
