@@ -197,6 +197,11 @@ def _decoded(cls: type[msgs.Message], data: bytes, encoding: str) -> msgs.Messag
     return msgs.decode(cls, data) if encoding == "msgpack" else _from_json(cls, data)
 
 
+def _wire_bytes(cls: type[msgs.Message], data: bytes, encoding: str) -> bytes:
+    """What travelled on the bus: a msgpack channel holds it already, a JSON one re-encodes to it bit for bit."""
+    return data if encoding == "msgpack" else msgs.encode(_from_json(cls, data))
+
+
 def _from_json(cls: type[msgs.Message], data: bytes) -> msgs.Message:
     dec = _json_decoders.get(cls)
     if dec is None:
@@ -422,7 +427,7 @@ def replay(run_dir: str | Path, node: str = "high-level", params: dict[str, Any]
                     rnode.rejections.add(spec.name, f"not a {spec.schema.schema_name() if spec.schema else '?'}")
                     continue
                 try:   # the bus's own decode and validation, on the wire bytes
-                    msg = msgs.decode(cls, msgs.encode(_decoded(cls, message.data, channel.message_encoding)))
+                    msg = msgs.decode(cls, _wire_bytes(cls, message.data, channel.message_encoding))
                 except msgs.MessageError as exc:
                     rnode.rejections.add(spec.name, str(exc))
                     continue

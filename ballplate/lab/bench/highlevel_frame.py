@@ -34,7 +34,7 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
     from ballplate_common.station import StationConfig
     from ballplate_runtime.bus import BusConfig
     from ballplate.scenarios import RunConfig
-    from hil_sim.renderer import StereoRenderer
+    from hil_sim.renderer import Appearance, StereoRenderer
     from services.highlevel.config import HighLevelConfig
     from services.highlevel.service import HighLevel
 
@@ -42,8 +42,6 @@ def highlevel_frame_ms(n_frames: int, scenario: str = "paper-test-1", seed: int 
     cfg = HighLevelConfig.from_dict({**run.highlevel_config(""), "clock": "lockstep", "run_dir": ""})
     station = StationConfig()
     calib = station.stereo_rig().build()
-    from hil_sim.renderer import Appearance
-
     renderer = StereoRenderer(calib, seed=seed,
                               appearance=Appearance(marker_pattern="coded") if ball == "marked" else None)
     core = HighLevel(cfg)
