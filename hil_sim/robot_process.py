@@ -55,15 +55,19 @@ def run_process(config: RobotProcessConfig, stop: threading.Event | None = None)
             end_gc()
         s = loop.stats
         log.info("stopped at t=%.3f s: %d periods, %d frames, %d commands (%d refused, %d clamped), "
-                 "realtime factor %.2f (physics %.2f ms/period, render %.2f ms/frame), %d stall(s)%s",
+                 "realtime factor %.2f (physics %.2f ms/period, render %.2f ms/frame), %d stall(s)%s%s",
                  s.sim_time, s.periods, s.frames, s.commands, s.refused, driver.clamp_count, s.realtime_factor,
                  1e3 * s.step_time / max(s.periods, 1), 1e3 * s.capture_time / max(s.frames, 1), s.stalls,
+                 "" if (age := s.command_age_summary()) is None else
+                 f"; newest command {age['median_ms']:.1f} ms old at each period (median, p99 {age['p99_ms']:.1f},"
+                 f" max {age['max_ms']:.1f}), {s.extrapolated} period(s) extrapolated beyond it",
                  f", dropped participants: {io.master.dropped}" if io.master is not None and io.master.dropped else "")
         if config.stats_file:
             from ballplate_runtime.stats import write_stats
 
             write_stats(config.stats_file, node, sim_time=s.sim_time, periods=s.periods, frames=s.frames,
-                        exchanges=s.exchanges,
+                        exchanges=s.exchanges, commands=s.commands, commands_extrapolated=s.extrapolated,
+                        command_age=s.command_age_summary(),
                         stalls=s.stalls, wall_time=s.wall_time, image_blackouts=loop.blackouts.summary(),
                         image_link=loop.image_link.summary() if loop.image_link is not None else None,
                         dropped_participants=[list(d) for d in (io.master.dropped if io.master else [])],

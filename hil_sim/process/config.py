@@ -44,6 +44,15 @@ class RobotProcessConfig:
     join_timeout: float = 1.0               # wall s a registered participant may go without its first ack
     stall_threshold: float = 0.05           # s late = a stall (realtime): log, simulate the missed periods
     max_catch_up: float = 1.0               # s of missed wall time a stall's catch-up simulates at most
+    command_interpolation: bool = True      # realtime: the joint commands resampled at each period's instant
+                                            # (hil_sim.process.command_stream); False: the newest as it arrives
+    command_delay: float = 0.005            # realtime, interpolation: s the command curve is sampled behind the
+                                            # period's instant, at least (one servo period: the next command is in)
+    command_max_delay: float = 0.015        # ... and at most: in between, the 95th percentile of the commands'
+                                            # age (a jitter buffer; = command_delay: fixed)
+    command_extrapolation: float = 0.01     # realtime, interpolation: s the motion is carried on beyond the
+                                            # newest command, then brought to rest over command_stop_time
+    command_stop_time: float = 0.04         # (a controlled stop); then no target: the driver holds there
     ball_start: tuple[float, float] | None = None
     ball_orientation: tuple[float, ...] | None = None   # 9 values, body -> plate at t=0, row-major
     hold_tilt: tuple[float, float] | None = None   # (roll, pitch): the process servoes the plate there itself
@@ -75,6 +84,13 @@ class RobotProcessConfig:
                 raise ConfigError(f"{n} must be positive")
         if not 0 <= self.realtime_priority <= 99:
             raise ConfigError(f"realtime_priority must be in [0, 99] (got {self.realtime_priority})")
+        for n in ("command_delay", "command_max_delay", "command_extrapolation"):
+            if not (math.isfinite(getattr(self, n)) and 0 <= getattr(self, n) <= 0.05):
+                raise ConfigError(f"{n} must be in [0, 0.05] s (got {getattr(self, n)})")
+        if self.command_max_delay < self.command_delay:
+            raise ConfigError(f"command_max_delay must be >= command_delay ({self.command_delay} s)")
+        if not (math.isfinite(self.command_stop_time) and 0 < self.command_stop_time <= 0.5):
+            raise ConfigError(f"command_stop_time must be in (0, 0.5] s (got {self.command_stop_time})")
         if not (math.isfinite(self.max_catch_up) and self.max_catch_up >= 0):
             raise ConfigError(f"max_catch_up must be >= 0 (got {self.max_catch_up})")
         if self.hold_tilt is not None and max(abs(v) for v in self.hold_tilt) > math.radians(20):

@@ -41,10 +41,16 @@ class LoopIO:
         the earliest ``wake`` the participants asked for (None: none)."""
         return None
 
+    def take_commands(self, upto: float | None = None) -> list[msgs.JointCommand]:
+        """The commands received and not taken yet, in arrival order (``upto`` given: those stamped at or
+        before it; later ones stay queued for their periods)."""
+        return []
+
     def latest_command(self, upto: float | None = None) -> msgs.JointCommand | None:
-        """The command to apply now: the newest received (``upto`` given: the newest stamped at or before it;
-        later ones stay queued for their periods)."""
-        return None
+        """The command to apply now: the newest of :meth:`take_commands` (older ones are superseded, as on a
+        real servo bus)."""
+        cmds = self.take_commands(upto)
+        return cmds[-1] if cmds else None
 
     def discard_commands(self) -> None:
         """Forget the commands received and not applied (the loop leaves its safe state: they are stale)."""
@@ -164,16 +170,15 @@ class ZenohIO(LoopIO):
             return self.master.tick(seq, t, period, stage, stamps)
         return None
 
-    def latest_command(self, upto: float | None = None) -> msgs.JointCommand | None:
-        """The newest command (one per period is applied; older ones are superseded, as on a real servo bus).
-        ``upto`` (lockstep): the newest stamped at or before it; the ones stamped later are kept for their own
-        periods (a frame exchange brings the commands of several periods at once)."""
+    def take_commands(self, upto: float | None = None) -> list[msgs.JointCommand]:
+        # ``upto``: a frame exchange brings the commands of several periods at once (lockstep); realtime
+        # resampling takes those stamped up to the period's instant
         with self._cmd_lock:
             if upto is None:
-                cmd = self._commands[-1] if self._commands else None
-                self._commands.clear()
-                return cmd
-            cmd = None
-            while self._commands and self._commands[0].stamp <= upto + 1e-9:
-                cmd = self._commands.pop(0)
-            return cmd
+                cmds, self._commands = self._commands, []
+                return cmds
+            n = 0
+            while n < len(self._commands) and self._commands[n].stamp <= upto + 1e-9:
+                n += 1
+            cmds, self._commands = self._commands[:n], self._commands[n:]
+            return cmds

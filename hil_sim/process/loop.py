@@ -4,7 +4,8 @@ Per control period (5 ms) the loop publishes ``joint_state`` (every period), ``s
 driver captured a frame, 50 Hz; a simulated driver's pairs go through :class:`hil_sim.image_link.ImageLink`,
 the true world's latency, jitter and loss, keeping their capture stamps), ``ground_truth`` (simulation only,
 also written to ``ground_truth.csv``),
-then lets the clock pass, applies the latest ``joint_command`` (the driver clamps it) and, for a simulated
+then lets the clock pass, applies the period's ``joint_command`` (the driver clamps it; realtime: the command
+stream resampled at the period's instant, :mod:`hil_sim.process.command_stream`) and, for a simulated
 driver, steps it by one period. ``stereo_calibration`` is published once on activation and served by a
 queryable; ``robot_lifecycle`` (the driver's state) and ``lifecycle/<node>`` (this process's) on change.
 
@@ -47,6 +48,7 @@ from ballplate_runtime.timing_log import TimingLog
 from hil_sim.driver import CommandError, DriverError, LifecycleError, RobotDriver, StereoFrame
 from hil_sim.ground_truth import GroundTruthWriter
 from hil_sim.image_link import ImageLink
+from hil_sim.process.command_stream import CommandStream
 from hil_sim.process.config import RobotProcessConfig
 from hil_sim.process.hooks import ImageBlackouts
 from hil_sim.process.io import LoopIO
@@ -80,6 +82,10 @@ class RobotLoop:
         self._safe: dict[str, Any] | None = None
         self._safe_tilt: np.ndarray | None = None
         self._safe_q: np.ndarray | None = None
+        self._commands: CommandStream | None = None     # realtime: the servo's commands, resampled per period
+        if config.clock == "realtime" and config.command_interpolation:
+            self._commands = CommandStream(config.command_delay, config.command_extrapolation,
+                                           config.command_stop_time, config.command_max_delay)
         # a simulated driver's camera link (image.latency_ms/jitter_ms/drop_rate); a hardware head has its own
         self.image_link: ImageLink[StereoFrame] | None = None
         if driver.simulated:
@@ -285,6 +291,8 @@ class RobotLoop:
                         self.driver.now(), time.time() - self._safe["wall"])
             self._safe = None
             self.io.discard_commands()      # computed before the outage (a frame exchange's later periods)
+            if self._commands is not None:
+                self._commands.clear()
             self._set_node_state("active", "bus back")
         return self._safe is not None
 
@@ -328,14 +336,21 @@ class RobotLoop:
         if self._hold_q is not None:
             d.write(self._hold_q, None)
             return
-        # lockstep: the command of this period (a frame exchange brought those of the periods after it too)
-        cmd = self.io.latest_command(self.driver.now() if self.cfg.clock == "lockstep" else None)
-        if cmd is None:
+        if self.cfg.clock == "lockstep":
+            # the command of this period (a frame exchange brought those of the periods after it too)
+            cmd = self.io.latest_command(self.driver.now())
+            target = None if cmd is None else (cmd.position, cmd.velocity)
+        elif self._commands is not None:
+            target = self._interpolated()
+        else:
+            cmd = self.io.latest_command()
+            target = None if cmd is None else (cmd.position, cmd.velocity)
+        if target is None:
             d.check_watchdog()       # commands stopped: the driver holds after its command_timeout
             return
         self.stats.commands += 1
         try:
-            res = d.write(cmd.position, cmd.velocity)
+            res = d.write(*target)
         except CommandError as exc:
             self.stats.refused += 1
             if self.stats.refused <= 5 or self.stats.refused % 1000 == 0:
@@ -343,6 +358,19 @@ class RobotLoop:
             return
         if res.clamped and (d.clamp_count <= 5 or d.clamp_count % 1000 == 0):
             log.warning("joint command clamped (%s), %d so far", res.detail, d.clamp_count)
+
+    def _interpolated(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Realtime: the target of this period, sampled from the command stream at its instant (``_wall``, the
+        period's bus time; :mod:`hil_sim.process.command_stream` says why). Commands stamped after the instant
+        wait for a later period, so a stall's catch-up replays them in order."""
+        assert self._commands is not None and self._wall is not None
+        for cmd in self.io.take_commands(self._wall):
+            self._commands.add(cmd)
+        s = self._commands.sample(self._wall)
+        if s is None:
+            return None
+        self.stats.track_command(s.age, s.extrapolated)
+        return s.position, s.velocity
 
     def _advance(self) -> None:
         d = self.driver
@@ -445,6 +473,7 @@ class RobotLoop:
         for _ in range(n):
             if self._done():
                 break
+            self._wall = self._nominal(k)      # the instant this period stands for (command interpolation)
             self._record(publish=False)
             self._apply_command()
             self._advance()
