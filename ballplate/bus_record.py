@@ -56,6 +56,7 @@ from ballplate_common import keys
 from ballplate_common import messages as msgs
 from ballplate_runtime import diskio
 from ballplate_runtime.bus import Node
+from ballplate_runtime.realtime import background_thread
 
 log = logging.getLogger("ballplate.bus_record")
 
@@ -150,8 +151,10 @@ class BusRecorder:
 
     def __init__(self, run_dir: str | Path, *, namespace: str = "ballplate", clock: str = "lockstep",
                  queue_size: int = 50_000, queue_bytes: int = 256 * 1024 * 1024, view_every: int = 5,
-                 chunk_size: int = 4 * 1024 * 1024, compression: str = "zstd", min_free: int = 2 * 1024**3):
+                 chunk_size: int = 4 * 1024 * 1024, compression: str = "zstd", min_free: int = 2 * 1024**3,
+                 background: bool = False):
         self.path = Path(run_dir) / FILE_NAME
+        self.background = background      # the writer thread niced behind the stack (realtime runs)
         self.namespace, self.clock = namespace, clock
         self.view_every = max(0, int(view_every))
         self.max_bytes = queue_bytes
@@ -264,6 +267,8 @@ class BusRecorder:
         return self._tick_ns if self.clock == "lockstep" else arrival_ns
 
     def _work(self) -> None:
+        if self.background:
+            background_thread(log, "bus.mcap writer")
         while True:
             item = self._q.get()
             if item is _STOP:

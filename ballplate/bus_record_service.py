@@ -54,7 +54,8 @@ def run(config: BusRecordConfig) -> int:
     out = Path(config.run_dir)
     out.mkdir(parents=True, exist_ok=True)
     with service_node(config.name, bus_from_dict(config.bus), log) as (node, stop):
-        rec = BusRecorder(out, namespace=node.ns, clock=config.clock, view_every=config.view_every)
+        rec = BusRecorder(out, namespace=node.ns, clock=config.clock, view_every=config.view_every,
+                          background=config.clock == "realtime")
         rec.attach(node)
         log.info("recording the bus (%s/**) to %s", node.ns, rec.path)
         try:

@@ -183,9 +183,11 @@ class Launcher:
                 node = Node("launcher", stack.bus_config(), logger=log).open()
                 mon.attach(node)
                 if self.record:
-                    recorder = Recorder(self.run_dir, image_every=25 if self.forever else 10)
+                    # realtime: recording is background work, behind the stack (ballplate_runtime.realtime)
+                    background = self.cfg.clock == "realtime"
+                    recorder = Recorder(self.run_dir, image_every=25 if self.forever else 10, background=background)
                     recorder.attach(node)
-                    bus_rec = BusRecorder(self.run_dir, namespace=node.ns, clock=self.cfg.clock)
+                    bus_rec = BusRecorder(self.run_dir, namespace=node.ns, clock=self.cfg.clock, background=background)
                     bus_rec.attach(node)
                 injector = faults.FaultInjector(self.cfg.faults, self.cfg.clock, stack, mon, stack.bus_config())
                 injector.start()              # lockstep: a clock participant before the robot ticks

@@ -48,6 +48,7 @@ from ballplate_common.rotations import geodesic_distance
 from ballplate_common.station import DEFAULT_STATION, StationConfig
 
 from ballplate_runtime.bus import Event, Node
+from ballplate_runtime.realtime import background_thread
 from .report import load_plan_polylines
 
 log = logging.getLogger("ballplate.recorder")
@@ -127,8 +128,9 @@ class Recorder:
     def __init__(self, run_dir: str | Path, *, image_every: int = 10, gt_every: int = 4, path_every: int = 10,
                  arm_every: int = 10, path_points: int = 3000, queue_size: int = 4000,
                  params: BallPlateParams = DEFAULT_PARAMS, station: StationConfig = DEFAULT_STATION,
-                 app_id: str = "ballplate"):
+                 app_id: str = "ballplate", background: bool = False):
         self.run_dir = Path(run_dir)
+        self.background = background      # the writer thread niced behind the stack (realtime runs)
         self.path = self.run_dir / "recording.rrd"
         self.params = params
         self.station = station
@@ -210,6 +212,8 @@ class Recorder:
 
     # ------------------------------------------------------------------ writer thread
     def _work(self) -> None:
+        if self.background:
+            background_thread(log, "rerun recorder")
         next_plan_check = 0.0
         try:
             while True:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import threading
 import time
 from typing import Any, Iterable
 
@@ -115,3 +116,25 @@ def apply_scheduling(log: logging.Logger, what: str, *, priority: int = 0, polic
         except (OSError, AttributeError) as exc:
             log.warning("%s: %s priority %d not permitted (%s): normal scheduling", what, name, priority, exc)
     return out
+
+
+BACKGROUND_NICE = 10
+"""nice value of the launcher's recording threads in realtime (a nice-0 task gets ~9x their CPU share)"""
+
+
+def background_thread(log: logging.Logger, what: str, nice: int = BACKGROUND_NICE) -> bool:
+    """Make the calling thread background work: nice ``nice`` (Linux: a thread is a task with its own nice
+    value, and raising it is always permitted). For the recorders in a realtime run: on 2 cores the
+    launcher's bus.mcap and rerun writers took the CPU the robot loop needed (realtime Test 1: 11-57 robot
+    periods a run over 50 ms late with them, 0-1 without, docs/ARCHITECTURE.md "realtime commands"); behind
+    the stack, they queue and catch up when the CPU is free, and drop (counted) only when their bounded queues
+    are full. Returns False (logged) where the platform does not allow it."""
+    try:
+        tid = threading.get_native_id()
+        nice = max(nice, os.getpriority(os.PRIO_PROCESS, tid))   # never above what it had
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (OSError, AttributeError) as exc:
+        log.info("%s: background priority (nice %d) not applied (%s)", what, nice, exc)
+        return False
+    log.info("%s: background thread (nice %d) behind the realtime stack", what, nice)
+    return True

@@ -255,6 +255,27 @@ def test_scheduling_applies_or_falls_back_with_a_log_line():
     assert ("loop thread under SCHED_FIFO priority 5" in out) if "applied" in out else ("not permitted" in out)
 
 
+def test_a_background_thread_is_niced_alone():
+    """The recorders' writer threads in a realtime run: that thread's nice goes up, the process's other
+    threads (and the processes it starts) keep theirs."""
+    out = _child("""
+        import logging, os, threading
+        logging.basicConfig(level="INFO")
+        from ballplate_runtime.realtime import BACKGROUND_NICE, background_thread
+        base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        seen = {}
+        def work():
+            seen["ok"] = background_thread(logging.getLogger("t"), "writer")
+            seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        t = threading.Thread(target=work)
+        t.start(); t.join()
+        assert seen["ok"] and seen["nice"] == max(BACKGROUND_NICE, base), seen
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base
+        print("nice", seen["nice"], "main", base)
+    """)
+    assert "writer: background thread (nice" in out and "main" in out
+
+
 def test_single_thread_opencv():
     out = _child("""
         import logging, cv2
