@@ -114,7 +114,7 @@ class Launcher:
 
     def __init__(self, cfg: RunConfig, *, forever: bool = False, progress: TextIO | None = None,
                  overrides: dict[str, dict[str, Any]] | None = None, children: list[ChildSpec] | None = None,
-                 startup_timeout: float = 120.0, grace: float = 10.0, record: bool = True,
+                 startup_timeout: float = 120.0, grace: float = 10.0, record: bool = True, bus_priority: int = 0,
                  tty: bool | None = None, router_listen: str | None = None,
                  secure: "bool | security.SecureStack" = False):
         self.cfg = cfg
@@ -123,6 +123,7 @@ class Launcher:
         self.cfg = cfg.with_(out_dir=str(self.run_dir))
         self.progress = Progress(progress or sys.stderr, tty=tty)
         self.startup_timeout, self.grace, self.record = startup_timeout, grace, record
+        self.bus_priority = bus_priority   # realtime: the in-process router's threads under SCHED_FIFO (0: off)
         self._children = children
         self._overrides = overrides or {}
         self.router_listen = router_listen
@@ -181,6 +182,10 @@ class Launcher:
             try:
                 stack.open_router()
                 node = Node("launcher", stack.bus_config(), logger=log).open()
+                if self.bus_priority and self.cfg.clock == "realtime":   # the router routes every message
+                    from ballplate_runtime.realtime import bus_threads
+
+                    bus_threads(log, "launcher (router)", self.bus_priority)
                 mon.attach(node)
                 if self.record:
                     # realtime: recording is background work, behind the stack (ballplate_runtime.realtime)

@@ -115,7 +115,41 @@ def apply_scheduling(log: logging.Logger, what: str, *, priority: int = 0, polic
             log.info("%s: loop thread under %s priority %d", what, name, prio)
         except (OSError, AttributeError) as exc:
             log.warning("%s: %s priority %d not permitted (%s): normal scheduling", what, name, priority, exc)
+        else:
+            out["bus_threads"] = bus_threads(log, what, prio, pol)
     return out
+
+
+BUS_THREAD_NAMES = ("rx-", "tx-", "acc-", "net-", "app-", "tokio-rt-worker")
+"""names (prefixes) of Zenoh's runtime threads (its tokio pools), as the kernel lists them"""
+
+
+def bus_threads(log: logging.Logger, what: str, priority: int, policy: int | None = None) -> int:
+    """Put this process's Zenoh threads (which receive and send every message: the loop thread alone under
+    SCHED_FIFO still waits for them) under ``policy`` (SCHED_FIFO) at ``priority``. Call it once the session
+    is open (its pools exist then). Under two CPU hogs at nice 0 with only the loop threads raised, setpoints
+    reached the servo 0.3 s late and its watchdog tripped. Returns how many threads were raised."""
+    pol = os.SCHED_FIFO if policy is None else policy
+    raised, failed = 0, None
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError as exc:
+        log.warning("%s: bus threads not raised (%s)", what, exc)
+        return 0
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            if comm.startswith(BUS_THREAD_NAMES):
+                os.sched_setscheduler(int(tid), pol, os.sched_param(priority))
+                raised += 1
+        except OSError as exc:      # gone meanwhile, or not permitted
+            failed = exc
+    if raised:
+        log.info("%s: %d bus (Zenoh) threads under real-time priority %d", what, raised, priority)
+    elif failed is not None:
+        log.warning("%s: bus threads not raised (%s)", what, failed)
+    return raised
 
 
 BACKGROUND_NICE = 10

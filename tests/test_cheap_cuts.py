@@ -243,11 +243,27 @@ def test_scheduling_applies_or_falls_back_with_a_log_line():
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
         bad = apply_scheduling(log, "servo", cpus=[4096])            # no such CPU: stays on all of them
         assert bad["cpus"] is None
+        import zenoh
+        quiet = zenoh.Config.from_json5('{"scouting": {"multicast": {"enabled": false}, "gossip": {"enabled": '
+                                        'false}}, "listen": {"endpoints": []}}')   # alone: nothing to find
+        session = zenoh.open(quiet)                                  # its runtime threads: app-0, net-0, ...
+        from ballplate_runtime.realtime import BUS_THREAD_NAMES
+        def bus():
+            return [int(t) for t in os.listdir("/proc/self/task")
+                    if open(f"/proc/self/task/{t}/comm").read().strip().startswith(BUS_THREAD_NAMES)]
+        import time
+        deadline = time.monotonic() + 30
+        while not bus() and time.monotonic() < deadline:             # (spawned as the runtime starts)
+            time.sleep(0.05)
+        before = bus()
         on = apply_scheduling(log, "servo", priority=5)
         if on["priority"]:                                           # root / CAP_SYS_NICE here
             assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 5
+            assert before and on["bus_threads"] >= len(before)
+            assert all(os.sched_getscheduler(t) == os.SCHED_FIFO for t in before)
         else:
             assert os.sched_getscheduler(0) == os.SCHED_OTHER
+        session.close()
         print("applied" if on["priority"] else "refused")
     """)
     assert "real-time scheduling and CPU affinity are off in lockstep" in out

@@ -87,6 +87,7 @@ def _realtime_overrides(priority: int, cpus: str | None) -> dict | None:
     out = {"servo": dict(extra), "robot": dict(extra), "high-level": dict(extra)}
     if priority:   # the high level consumes what the robot and the servo produce: below them
         out["high-level"]["realtime_priority"] = max(1, priority - 10)
+        out["launcher"] = {"bus_priority": priority}   # its in-process router carries every message
     return out
 
 

@@ -19,7 +19,8 @@ def main(argv: list[str] | None = None) -> None:
         ballplate.figures.run_figures = lambda *a, **k: []
     cfg = RunConfig.build(spec["scenario"], **spec["build"])
     with open(spec["progress"], "w") as progress:
-        res = Launcher(cfg, overrides=spec["overrides"], progress=progress, tty=False).run()
+        res = Launcher(cfg, overrides=spec["overrides"], progress=progress, tty=False,
+                       bus_priority=spec.get("bus_priority", 0)).run()
     rep = res.report or {}
     sim = (rep.get("metrics") or {}).get("sim_time")
     print(json.dumps({"exit_code": res.exit_code, "status": res.status, "end_reason": res.end_reason,

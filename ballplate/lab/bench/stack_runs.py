@@ -55,10 +55,15 @@ def run_stack(name: str, scenario: str, build: dict[str, Any], timing_for: tuple
     run_dir = runs_dir / name
     (run_dir / "bench").mkdir(parents=True, exist_ok=True)
     overrides = {p: {"timing_log": str((run_dir / "bench" / f"{p}.json").resolve())} for p in timing_for}
+    launcher = {}
     for p, extra in (extra_overrides or {}).items():
+        if p == "launcher":          # the launcher's own options (Launcher(...)), not a process config
+            launcher = dict(extra)
+            continue
         overrides[p] = {**overrides.get(p, {}), **extra}
     spec = {"scenario": scenario, "build": {**build, "out_dir": str(run_dir.resolve())}, "overrides": overrides,
-            "progress": str((run_dir / "bench" / "progress.log").resolve()), "figures": figures}
+            "progress": str((run_dir / "bench" / "progress.log").resolve()), "figures": figures,
+            "bus_priority": int(launcher.get("bus_priority", 0))}
     spec_path = run_dir / "bench" / "spec.json"
     spec_path.write_text(json.dumps(spec, indent=2))
     t0 = time.monotonic()
