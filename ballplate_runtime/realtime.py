@@ -160,7 +160,7 @@ def background_thread(log: logging.Logger, what: str, nice: int = BACKGROUND_NIC
     """Make the calling thread background work: nice ``nice`` (Linux: a thread is a task with its own nice
     value, and raising it is always permitted). For the recorders in a realtime run: on 2 cores the
     launcher's bus.mcap and rerun writers took the CPU the robot loop needed (realtime Test 1: 11-57 robot
-    periods a run over 50 ms late with them, 0-1 without, docs/ARCHITECTURE.md "realtime commands"); behind
+    periods a run over 50 ms late with them, 0-1 without, docs/ARCHITECTURE.md "recording in realtime"); behind
     the stack, they queue and catch up when the CPU is free, and drop (counted) only when their bounded queues
     are full. Returns False (logged) where the platform does not allow it."""
     try:

@@ -4,14 +4,15 @@ The servo and the robot each run a 5 ms loop on their own timer. Commands are st
 bus clock, CLOCK_MONOTONIC: one clock for every process of a host; across hosts it needs synchronised clocks)
 and reach the robot a few ms later, with a jitter of a few ms against its periods. Applied as they arrived, the
 plate followed the servo late by a varying 0-10 ms and 28 % of the periods got no new command at all
-(Test 1 in realtime, measured 2026-12-18): the measured joint accelerations reached 4x the lockstep run's, and
+(Test 1 in realtime, measured 2026-12-18): the measured joint accelerations peaked at 4x the lockstep run's, and
 the ball, kicked, slipped by 0.5 rad of orientation. A real arm controller interpolates its command stream for
 the same reason (KUKA FRI, UR ``servoj``'s lookahead, ros2_control's joint trajectory controller).
 
 :class:`CommandStream` keeps the last few commands in stamp order and returns the target at an instant ``t``:
-the piecewise-linear curve through their positions, evaluated at ``t - delay``. With ``delay`` one servo period
-the two commands around that instant have almost always arrived (interpolation: the error of a chord, a T^2/8
-of the joint acceleration, ~60 urad at 20 rad/s^2). The velocity feed-forward is the servo's, interpolated the
+the piecewise-linear curve through their positions, evaluated at ``t - delay``. The delay is a jitter buffer's:
+from one servo period up to ``max_delay``, following the 95th percentile of the newest command's age at our
+instants, so that the two commands around ``t - delay`` have almost always arrived (interpolation: the error of
+a chord, a T^2/8 of the joint acceleration, ~60 urad at 20 rad/s^2). The velocity feed-forward is the servo's, interpolated the
 same way (continuous: a chord's slope would jump at every command, and so would the torque of the joint
 motors' velocity term). Beyond the newest command the motion is carried on for ``max_extrapolation``, then
 brought to rest over ``stop_time`` (a controlled stop: when the whole machine stalls, the robot's catch-up
