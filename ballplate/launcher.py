@@ -45,7 +45,7 @@ from .bus_record import BusRecorder
 from .stack import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, START_ORDER, STOP_ORDER_LOCKSTEP,  # noqa: F401
                     STOP_ORDER_REALTIME, ChildProcess, ChildSpec, LaunchError, Stack, free_port, log_tail,
                     open_loopback_router)
-from .scenarios import SCENARIOS, RunConfig
+from .scenarios import FRANKA_SIM, SCENARIOS, RunConfig
 
 log = logging.getLogger("ballplate.launcher")
 
@@ -116,7 +116,7 @@ class Launcher:
                  overrides: dict[str, dict[str, Any]] | None = None, children: list[ChildSpec] | None = None,
                  startup_timeout: float = 120.0, grace: float = 10.0, record: bool = True, bus_priority: int = 0,
                  tty: bool | None = None, router_listen: str | None = None,
-                 secure: "bool | security.SecureStack" = False):
+                 secure: "bool | security.SecureStack" = False, franka_sim_priority: int = 0):
         self.cfg = cfg
         self.forever = forever
         self.run_dir = Path(cfg.out_dir) if cfg.out_dir else default_run_dir(cfg.scenario)
@@ -130,6 +130,9 @@ class Launcher:
         self.secure = secure      # True / a SecureStack: mutual TLS + access control (Stack)
         # set it (a signal handler, a key press, a timer: `ballplate up`) to print every process's latched status
         self.status_request = threading.Event()
+        self._franka_sim: Any = None      # --robot-address franka-sim: the server started for the run
+        self.franka_sim_priority = franka_sim_priority   # its SCHED_FIFO priority (0: normal scheduling)
+        self._start_error: LaunchError | None = None
 
     def child_specs(self) -> list[ChildSpec]:
         if self._children is not None:
@@ -139,6 +142,9 @@ class Launcher:
             configs[name] = {**configs[name], **extra}   # stats files; sim-only fault schedules (robot)
         for name, extra in self._overrides.items():
             configs[name] = {**configs[name], **extra}
+        if self._franka_sim is not None:   # the address of the franka-sim this run started
+            robot = configs["robot"]
+            robot["driver_config"] = {**robot.get("driver_config", {}), "robot_address": self._franka_sim.address}
         specs = []
         for name, conf in configs.items():
             try:   # typed here, before anything starts: a key the launcher got wrong fails now, naming the process
@@ -165,7 +171,36 @@ class Launcher:
             root.setLevel(old_level)
             handler.close()
 
+    def _start_franka_sim(self) -> None:
+        """``--robot-address franka-sim``: a franka-sim server of the run's own, on a free loopback address."""
+        from hil_sim.franka_robot.launcher import franka_sim_python, start_franka_sim
+
+        python = franka_sim_python()
+        if python is None:
+            raise LaunchError("robot", "--robot-address franka-sim: franka-sim is not installed (make puts it in "
+                                       ".venv/franka-sim; BALLPLATE_FRANKA_SIM_PYTHON names another interpreter)")
+        self.progress.show("starting: franka-sim", "start")
+        try:
+            self._franka_sim = start_franka_sim(python, model_dir=str(self.run_dir.resolve() / "franka-sim"),
+                                                priority=self.franka_sim_priority)
+        except RuntimeError as exc:
+            raise LaunchError("robot", f"franka-sim did not start: {str(exc).splitlines()[0]}") from None
+        log.info("franka-sim up at %s (log %s)", self._franka_sim.address, self._franka_sim.log_path)
+
     def _run(self) -> RunResult:
+        if self.cfg.driver == "franka" and self.cfg.robot_address == FRANKA_SIM and self._children is None:
+            try:
+                self._start_franka_sim()
+            except LaunchError as exc:   # raised inside the run's own try: reported as any start failure
+                self._start_error = exc
+        try:
+            return self._run_stack()
+        finally:
+            if self._franka_sim is not None:
+                self._franka_sim.stop()
+                self._franka_sim = None
+
+    def _run_stack(self) -> RunResult:
         (self.run_dir / "run.json").write_text(json.dumps(self.cfg.as_dict(), indent=2) + "\n")
         # report.json must be written however the run ends, a full disk included: its blocks are held from now on
         self._reserve = diskio.Reservation(self.run_dir / ".report.json.reserve", REPORT_RESERVE)
@@ -180,6 +215,8 @@ class Launcher:
         status, end_reason, end_time, error = "failed", "", None, None
         with _Signals() as sig:
             try:
+                if self._start_error is not None:
+                    raise self._start_error
                 stack.open_router()
                 node = Node("launcher", stack.bus_config(), logger=log).open()
                 if self.bus_priority and self.cfg.clock == "realtime":   # the router routes every message

@@ -67,6 +67,18 @@ def _servo(conf: dict[str, Any], node: "ReplayNode") -> Any:
     return ServoService(ServoConfig.from_dict(conf), node)
 
 
+def _recorded_arm(rec_path: Path, namespace: str) -> msgs.ArmDescriptionMsg | None:
+    """The arm description the robot published in the run (None: a recording from before it did)."""
+    topic = keys.ARM_DESCRIPTION.key(namespace)
+    with open(rec_path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(topics=[topic]):
+            try:
+                return _decoded(msgs.ArmDescriptionMsg, message.data, channel.message_encoding)
+            except msgs.MessageError:
+                continue
+    return None
+
+
 NODES: dict[str, NodeKind] = {
     "high-level": NodeKind("high-level", _highlevel, lambda s: s.lifecycle("active", s.cfg.clock),
                            lambda s: s.lifecycle("finalized", s.core.phase)),
@@ -113,6 +125,7 @@ class ReplayNode:
         self.published: dict[str, keys.KeySpec] = {}        # key -> spec, of every publisher declared
         self.outputs: dict[str, list[tuple[tuple[int, float], msgs.Message]]] = {}
         self.tick: tuple[int, float] = (-1, -math.inf)     # (seq, stamp) of the tick being handled
+        self.arm: msgs.ArmDescriptionMsg | None = None      # what query(ARM_DESCRIPTION) answers
 
     def subscribe(self, spec: keys.KeySpec, handler: Callable[[Event], None] | None = None,
                   *, wildcard: bool = False, **fields: str) -> None:
@@ -136,8 +149,9 @@ class ReplayNode:
     def serve(self, spec: keys.KeySpec, provide: Callable[[], Any], **fields: str) -> None:
         pass
 
-    def query(self, spec: keys.KeySpec, timeout: float = 2.0, **fields: str) -> None:
-        return None
+    def query(self, spec: keys.KeySpec, timeout: float = 2.0, **fields: str) -> msgs.Message | None:
+        """The robot's arm description as the run recorded it; nothing else is answered (no peers)."""
+        return self.arm if spec is keys.ARM_DESCRIPTION else None
 
     def alive_nodes(self, timeout: float = 1.0) -> set[str]:
         return set()
@@ -363,6 +377,11 @@ def replay(run_dir: str | Path, node: str = "high-level", params: dict[str, Any]
 
     single_thread_opencv(log)        # as the service process does (OpenCV's own threads off)
     rnode = ReplayNode(conf.get("name", node), rec.namespace)
+    rnode.arm = _recorded_arm(rec.path, rec.namespace)
+    if rnode.arm is None and conf.get("arm_source", "robot") == "robot":
+        log.warning("%s holds no arm description (recorded before the robot served one): the %s takes the "
+                    "station config's arm", rec.path, node)
+        conf = {**conf, "arm_source": "station"}
     try:
         service = kind.make(conf, rnode)
     except (TypeError, ValueError) as exc:   # ConfigError is a ValueError

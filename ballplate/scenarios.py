@@ -28,6 +28,8 @@ Clock = ClockKind
 CONTROLLERS: tuple[str, ...] = ("ipbc", "pid")
 PLANNERS: tuple[str, ...] = ("paper", "shortest")
 DRIVERS: tuple[str, ...] = ("pybullet", "kinematic")
+FRANKA_SIM = "franka-sim"   # --robot-address: start franka-sim on this machine for the run
+FCI_PORT = 1337             # libfranka connects to this port only
 BALLS: tuple[str, ...] = ("plain", "marked")   # plain: the paper's (orientation integrated only); marked: also seen
 CLOCKS: tuple[str, ...] = CLOCK_KINDS
 SERVICES: tuple[str, ...] = ("robot", "servo", "high-level")
@@ -177,6 +179,27 @@ def check_driver(driver: str) -> str:
     return driver
 
 
+def check_robot_address(driver: str, clock: str, address: str) -> str:
+    """``--robot-address`` for ``--driver franka`` (which needs it, and the realtime clock): a host name or IP
+    address, ``HOST:1337`` (libfranka's only port), or :data:`FRANKA_SIM`. Returns the host (or FRANKA_SIM)."""
+    if driver != "franka":
+        if address:
+            raise ScenarioError(f"--robot-address is for --driver franka (got --driver {driver})")
+        return ""
+    if not address:
+        raise ScenarioError("--driver franka needs --robot-address: the FR3's FCI address, or franka-sim")
+    if clock != "realtime":
+        raise ScenarioError("--driver franka runs on the arm's own clock: --clock realtime (its default)")
+    if address == FRANKA_SIM:
+        return address
+    host, sep, port = address.rpartition(":") if address.count(":") == 1 else (address, "", "")
+    if sep and port != str(FCI_PORT):
+        raise ScenarioError(f"--robot-address {address}: libfranka connects to port {FCI_PORT} only")
+    if not host or any(c.isspace() or c in "/[]" for c in host):
+        raise ScenarioError(f"--robot-address {address!r} is not HOST[:{FCI_PORT}] or {FRANKA_SIM}")
+    return host
+
+
 def check_point(p: tuple[float, float], what: str) -> None:
     half = DEFAULT_PARAMS.workspace_half
     if not all(math.isfinite(v) for v in p):
@@ -307,6 +330,7 @@ class RunConfig:
     tolerance_rad: float = DEFAULT_TOLERANCE_RAD  # true final d_r of a successful run (re-orientations only)
     plan_bound: float | None = None     # |x|, |y| bound of any plan (None: the workspace square)
     ball: str = "plain"                 # "marked": coded dots, the orientation is seen and fused (`run --ball`)
+    robot_address: str = ""             # --driver franka: the FR3's FCI host, or FRANKA_SIM (`run --robot-address`)
 
     @classmethod
     def build(cls, scenario: str, *, controller: str = "ipbc", planner: str | None = None,
@@ -316,7 +340,7 @@ class RunConfig:
               faults: tuple[FaultSpec, ...] | list[FaultSpec] = (), realism: str = "ideal",
               perturb: tuple[str, ...] | list[str] = (), tolerance_mm: float | None = None,
               tolerance_rad: float | None = None, calibration: dict[str, Any] | None = None,
-              ball: str = "plain") -> "RunConfig":
+              ball: str = "plain", robot_address: str = "") -> "RunConfig":
         """The scenario's values, with the user's choices on top; raise ScenarioError on a bad combination."""
         if scenario not in SCENARIOS:
             raise ScenarioError(f"unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
@@ -324,6 +348,7 @@ class RunConfig:
             if value not in allowed:
                 raise ScenarioError(f"unknown {what} {value!r} (choose from {', '.join(allowed)})")
         check_driver(driver)
+        robot_address = check_robot_address(driver, clock, robot_address)
         if ball not in BALLS:
             raise ScenarioError(f"unknown ball {ball!r} (choose from {', '.join(BALLS)})")
         if planner is not None and planner not in PLANNERS:
@@ -373,7 +398,7 @@ class RunConfig:
             out_dir=out_dir, faults=tuple(faults), realism=real, calibration=calibration,
             tolerance_mm=float(tolerance_mm if tolerance_mm is not None else DEFAULT_TOLERANCE_MM),
             tolerance_rad=float(tolerance_rad if tolerance_rad is not None else DEFAULT_TOLERANCE_RAD),
-            plan_bound=sc.plan_bound, ball=ball,
+            plan_bound=sc.plan_bound, ball=ball, robot_address=robot_address,
         )
         check_plan_safety(cfg)
         return cfg
@@ -430,8 +455,18 @@ class RunConfig:
             "required_participants": ["servo", "high-level"] if self.clock == "lockstep" else [],
             "start_after": ["servo", "high-level"] if self.clock == "realtime" else [],
             "realism": self.realism.values,
-            **({"driver_config": {"ball_pattern": "coded"}} if self.ball == "marked" else {}),
+            **({"driver_config": self.driver_config()} if self.driver_config() else {}),
         }
+
+    def driver_config(self) -> dict[str, Any]:
+        """The robot process's ``driver_config``: the marked ball's pattern; for the FR3 the mixed-HIL cell (the
+        world simulated on its measured flange) and where the arm is (the launcher puts the address of the
+        franka-sim it started in place of FRANKA_SIM; franka-sim reports link 7's frame as O_T_EE)."""
+        out: dict[str, Any] = {"ball_pattern": "coded"} if self.ball == "marked" else {}
+        if self.driver == "franka":
+            out.update(world=True, images=True, robot_address=self.robot_address,
+                       ee_link="fr3_link7" if self.robot_address == FRANKA_SIM else "fr3_link8")
+        return out
 
     def servo_config(self, run_dir: str) -> dict[str, Any]:
         if self.clock == "realtime":

@@ -59,9 +59,9 @@ ONLY_LISTED_ROLES = frozenset({"faults"})
 #: lockstep, launcher's monitor and recorder, ``ballplate status``, the fault injector); nothing else reaches them.
 CONSUMES: dict[str, tuple[str, ...]] = {
     "robot": ("joint_command", "clock_ack", "clock_participant", "node_alive"),
-    "servo": ("plate_setpoint", "joint_state", "clock_tick"),
-    "high-level": ("stereo_images", "stereo_calibration", "joint_state", "servo_status", "node_alive",
-                   "clock_tick"),
+    "servo": ("arm_description", "plate_setpoint", "joint_state", "clock_tick"),
+    "high-level": ("arm_description", "stereo_images", "stereo_calibration", "joint_state", "servo_status",
+                   "node_alive", "clock_tick"),
     # the launcher records the whole bus (bus.mcap, ballplate.bus_record) besides its monitor and recorder
     "launcher": tuple(k.name for k in K.ALL_KEYS),
     "faults": ("clock_tick", "clock_participant"),

@@ -45,6 +45,10 @@ STEREO_IMAGES = KeySpec("stereo_images", "robot/camera/stereo", m.StereoImagePai
 STEREO_CALIBRATION = KeySpec("stereo_calibration", "robot/camera/calibration", m.StereoCalibrationMsg, "robot",
                              "once on activation (also a queryable)", "stereo intrinsics and extrinsics",
                              max_payload=16384)
+ARM_DESCRIPTION = KeySpec("arm_description", "robot/arm/description", m.ArmDescriptionMsg, "robot",
+                          "once on configure (also a queryable)",
+                          "the arm's kinematics (URDF), base, plate mounting, home posture and limits",
+                          max_payload=16384)
 ROBOT_LIFECYCLE = KeySpec("robot_lifecycle", "robot/lifecycle", m.LifecycleState, "robot", "on change",
                           "driver lifecycle state")
 GROUND_TRUTH = KeySpec("ground_truth", "sim/ground_truth", m.GroundTruth, "robot", "200 Hz (simulation only)",
@@ -75,7 +79,7 @@ NODE_STATUS = KeySpec("node_status", "status/{node}", m.NodeStatus, "any", "quer
                       "a node's current lifecycle state and counters, answered on query (ballplate status)")
 
 ALL_KEYS: tuple[KeySpec, ...] = (
-    JOINT_STATE, JOINT_COMMAND, STEREO_IMAGES, STEREO_CALIBRATION, ROBOT_LIFECYCLE, GROUND_TRUTH,
+    JOINT_STATE, JOINT_COMMAND, STEREO_IMAGES, STEREO_CALIBRATION, ARM_DESCRIPTION, ROBOT_LIFECYCLE, GROUND_TRUTH,
     CLOCK_TICK, CLOCK_ACK, CLOCK_PARTICIPANT,
     PLATE_SETPOINT, SERVO_STATUS, BALL_ESTIMATE, HIGHLEVEL_STATUS, NODE_ALIVE, NODE_LIFECYCLE, NODE_STATUS,
 )

@@ -15,6 +15,7 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -83,6 +84,55 @@ def rotation_log(R: np.ndarray) -> np.ndarray:
     return w * (angle / (2.0 * math.sin(angle)))
 
 
+Engine = Literal["numpy", "pinocchio", "auto"]
+"""Who computes the arm's pose and Jacobian for the IK: this module's numpy chain, Pinocchio (``pin``, the
+``kinematics`` extra: the same results to 1e-15, ~30x faster per pose and Jacobian, ~2x per servo IK solve;
+``ballplate bench`` measures it), or ``auto``: Pinocchio when it is installed and can model the chain, else
+numpy (the model says which, and why)."""
+
+
+class _PinocchioChain:
+    """The arm's chain as a Pinocchio model: the URDF's joints outside the chain to ``ee_link`` locked, a frame
+    for the plate (``ee_link`` composed with the tool), the base applied outside (a world-aligned Jacobian at
+    the plate's origin only rotates with it)."""
+
+    def __init__(self, urdf_text: str, ee_link: str, tool: np.ndarray, base: np.ndarray, joint_names: list[str]):
+        import pinocchio as pin   # the kinematics extra; ImportError: the caller falls back or says so
+
+        self.version = pin.__version__
+        try:
+            model = pin.buildModelFromXML(urdf_text)
+        except (RuntimeError, ValueError) as exc:
+            raise KinematicsError(f"Pinocchio cannot read the URDF ({str(exc).splitlines()[0][:200]})") from None
+        lock = [i for i, name in enumerate(model.names) if i > 0 and name not in joint_names]
+        if lock:
+            model = pin.buildReducedModel(model, lock, pin.neutral(model))
+        if list(model.names)[1:] != list(joint_names) or model.nq != len(joint_names) or model.nv != model.nq:
+            raise KinematicsError(f"Pinocchio's model of the chain ({list(model.names)[1:]}, nq {model.nq}) is not "
+                                  f"the chain's joints {joint_names} with one coordinate each")
+        if not model.existFrame(ee_link):
+            raise KinematicsError(f"Pinocchio's model has no frame {ee_link!r}")
+        ee = model.frames[model.getFrameId(ee_link)]
+        self.frame = model.addFrame(pin.Frame("ballplate_plate", ee.parentJoint, model.getFrameId(ee_link),
+                                              ee.placement * pin.SE3(np.asarray(tool, float)), pin.FrameType.OP_FRAME))
+        self.model, self.data = model, model.createData()
+        self._pin = pin
+        self._world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self._R = np.asarray(base, float)[:3, :3].copy()
+        self._base = np.asarray(base, float).copy()
+        self._identity_base = bool(np.array_equal(self._base, np.eye(4)))
+
+    def pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pin, model, data = self._pin, self.model, self.data
+        J = pin.computeFrameJacobian(model, data, q, self.frame, self._world)   # runs the forward kinematics
+        T = pin.updateFramePlacement(model, data, self.frame).homogeneous
+        if self._identity_base:
+            return T, J
+        R = self._R
+        J = np.vstack((R @ J[:3], R @ J[3:]))
+        return self._base @ T, J
+
+
 @dataclass(frozen=True)
 class JointLimits:
     lower: np.ndarray       # rad
@@ -105,12 +155,18 @@ class ArmModel:
     plate frame. Only revolute/continuous joints are actuated; fixed joints are folded into the chain."""
 
     def __init__(self, urdf_path: str | Path, ee_link: str, tool: np.ndarray | None = None,
-                 base: np.ndarray | None = None):
+                 base: np.ndarray | None = None, *, urdf_text: str | None = None, engine: Engine = "numpy"):
+        """``urdf_path``: the URDF file, or with ``urdf_text`` (the URDF itself, as a robot process serves it)
+        only a name for messages. ``engine``: who computes the pose and Jacobian in the IK, ``jacobian`` and
+        ``joint_velocity`` (see :data:`Engine`); :attr:`engine` says which one does, :attr:`engine_note` why."""
         self.urdf_path = str(urdf_path)
         self.ee_link = ee_link
         self.tool = np.eye(4) if tool is None else np.asarray(tool, float).copy()
         self.base = np.eye(4) if base is None else np.asarray(base, float).copy()
-        root = ET.parse(self.urdf_path).getroot()
+        try:
+            root = ET.fromstring(urdf_text) if urdf_text is not None else ET.parse(self.urdf_path).getroot()
+        except ET.ParseError as exc:
+            raise KinematicsError(f"{self.urdf_path}: not valid URDF XML ({exc})") from None
         by_child = {j.find("child").get("link"): j for j in root.findall("joint")}  # type: ignore[union-attr]
         chain: list[ET.Element] = []
         link = ee_link
@@ -180,6 +236,20 @@ class ArmModel:
         self.joint_names: list[str] = names
         self.link_names: list[str] = [self.base_link, *links]
         self.limits = JointLimits(np.array(lower), np.array(upper), np.array(vel), np.array(eff))
+        self.engine: str = "numpy"
+        self.engine_note = "asked for" if engine == "numpy" else ""
+        self._pin: _PinocchioChain | None = None
+        if engine not in ("numpy", "pinocchio", "auto"):
+            raise KinematicsError(f"engine must be 'numpy', 'pinocchio' or 'auto' (got {engine!r})")
+        if engine != "numpy":
+            try:
+                self._pin = _PinocchioChain(urdf_text if urdf_text is not None else Path(self.urdf_path).read_text(),
+                                            ee_link, self.tool, self.base, names)
+                self.engine, self.engine_note = "pinocchio", f"pinocchio {self._pin.version}"
+            except (ImportError, KinematicsError) as exc:
+                if engine == "pinocchio":
+                    raise KinematicsError(f"engine 'pinocchio': {exc}") from None
+                self.engine_note = f"pinocchio not usable ({exc})"
 
     @property
     def dof(self) -> int:
@@ -244,8 +314,17 @@ class ArmModel:
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """6 x dof geometric Jacobian of the plate-frame origin, world frame, rows [v; omega]."""
+        if self._pin is not None:
+            return self._pin.pose_and_jacobian(np.asarray(q, float))[1]
         z, p, T = self._frames(np.asarray(q, float))
         return self._jacobian(z, p, T)
+
+    def pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """world_from_plate and the Jacobian at ``q``, by the model's engine (the IK's inner step)."""
+        if self._pin is not None:
+            return self._pin.pose_and_jacobian(np.asarray(q, float))
+        z, p, T = self._frames(np.asarray(q, float))
+        return T, self._jacobian(z, p, T)
 
     @staticmethod
     def _jacobian(z: np.ndarray, p: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -291,14 +370,19 @@ class ArmModel:
         e = np.zeros(6)
         pos_err = rot_err = math.inf
         it = 0
+        pin = self._pin
         for it in range(max_iterations + 1):
-            z, p, T = self._frames(q)
+            if pin is not None:
+                T, J = pin.pose_and_jacobian(q)
+            else:
+                z, p, T = self._frames(q)
             e[:3] = p_target - T[:3, 3]
             e[3:] = rotation_log(R_target @ T[:3, :3].T)   # world-frame rotation taking current to target
             pos_err, rot_err = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
             if (pos_err <= position_tolerance and rot_err <= rotation_tolerance) or it == max_iterations:
                 break
-            J = self._jacobian(z, p, T)
+            if pin is None:
+                J = self._jacobian(z, p, T)
             A_inv = np.linalg.inv(J @ J.T + damping**2 * eye6)
             J_pinv = J.T @ A_inv
             dq = J_pinv @ e

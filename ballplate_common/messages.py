@@ -372,11 +372,56 @@ class HighLevelStatus(Message, frozen=True, tag="HighLevelStatus/1"):
             raise MessageError(f"detail too long ({len(self.detail)} characters)")
 
 
+class ArmDescriptionMsg(Message, frozen=True, tag="ArmDescription/1"):
+    """The arm as its robot process describes it, so that the services build their kinematics from the robot
+    they are driving instead of assuming one: the URDF text of the chain (kinematics only: meshes, if any,
+    are not needed), the link the plate is mounted on, the plate frame in that link (``ee_from_plate``), the
+    arm's base in the world (``world_from_base``), both 4x4 row-major; the nominal plate centre in the world
+    (where the servo holds it), the posture the servo starts from and pulls its nullspace towards, and the
+    joint limits the driver enforces (which may be a datasheet's rather than the URDF's)."""
+
+    robot: str                     # what is behind the driver, for logs ("pybullet: KUKA LBR iiwa 7", ...)
+    urdf: str
+    ee_link: str
+    ee_from_plate: list[float]
+    world_from_base: list[float]
+    plate_center: list[float]
+    home_position: list[float]
+    joint_names: list[str]
+    position_lower: list[float]
+    position_upper: list[float]
+    velocity_limit: list[float]
+    effort_limit: list[float]
+
+    def validate(self) -> None:
+        super().validate()
+        if not self.urdf.lstrip().startswith("<") or len(self.urdf) > 15_000:
+            raise MessageError("urdf is not URDF text, or longer than 15 000 characters (kinematics only: "
+                               "ballplate_common.arm.kinematic_urdf)")
+        if not self.ee_link or len(self.robot) > 256:
+            raise MessageError("ee_link is empty, or robot longer than 256 characters")
+        _finite_seq("ee_from_plate", self.ee_from_plate, 16)
+        _finite_seq("world_from_base", self.world_from_base, 16)
+        _finite_seq("plate_center", self.plate_center, 3)
+        n = len(self.joint_names)
+        if not 1 <= n <= 32:
+            raise MessageError(f"joint count out of range ({n})")
+        _finite_seq("home_position", self.home_position, n)
+        for name in ("position_lower", "position_upper", "velocity_limit", "effort_limit"):
+            values = getattr(self, name)
+            if len(values) != n or any(math.isnan(v) for v in values):
+                raise MessageError(f"{name} must have {n} values, none NaN")
+        if any(lo > hi for lo, hi in zip(self.position_lower, self.position_upper)):
+            raise MessageError("a joint's lower position limit is above its upper")
+        if any(not v > 0 for v in self.velocity_limit):
+            raise MessageError("velocity limits must be positive")
+
+
 MsgT = TypeVar("MsgT", bound=Message)
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
     ClockTick, ClockAck, LifecycleState, NodeStatus, JointState, JointCommand, StereoCalibrationMsg, StereoImagePair,
-    GroundTruth, PlateSetpoint, ServoStatus, BallEstimate, HighLevelStatus,
+    GroundTruth, PlateSetpoint, ServoStatus, BallEstimate, HighLevelStatus, ArmDescriptionMsg,
 )
 
 _encoder = msgspec.msgpack.Encoder()

@@ -24,7 +24,7 @@ from .camera import StereoRigConfig
 from .params import DEFAULT_PARAMS, BallPlateParams
 
 if TYPE_CHECKING:
-    from .kinematics import ArmModel
+    from .kinematics import ArmModel, Engine
 
 
 def default_urdf() -> str:
@@ -74,11 +74,11 @@ class StationConfig:
         T[:3, 3] = self.tool_xyz
         return T
 
-    def arm_model(self) -> "ArmModel":
+    def arm_model(self, engine: "Engine" = "numpy") -> "ArmModel":
         """The arm's kinematics (URDF chain to ``ee_link``) with the plate as its tool."""
         from .kinematics import ArmModel
 
-        arm = ArmModel(self.urdf, self.ee_link, self.tool)
+        arm = ArmModel(self.urdf, self.ee_link, self.tool, engine=engine)
         if self.datasheet_limits and arm.dof == len(IIWA7_R800_SPEED_DEG_S):
             arm.limits = iiwa7_r800_limits()
         return arm

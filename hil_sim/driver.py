@@ -358,6 +358,23 @@ class RobotDriver(abc.ABC):
         self._require("calibration()", CONFIGURED_STATES)
         return self._calibration()
 
+    def arm_description(self) -> msgs.ArmDescriptionMsg | None:
+        """The arm as the services should model it (its URDF chain, base, the plate on it, home posture and
+        the limits this driver enforces); the robot process serves it, and the servo and the high level build
+        their kinematics from it (``arm_source: "robot"``). None: this driver cannot describe its arm, and
+        the services need ``arm_source: "station"``."""
+        self._require("arm_description()", CONFIGURED_STATES)
+        return self._arm_description()
+
+    def _arm_description(self) -> msgs.ArmDescriptionMsg | None:
+        return None
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """:meth:`ground_truth` gives samples (a simulated world, or a hardware arm in a simulated cell): the
+        robot process then writes ground_truth.csv, from which a run is judged."""
+        return self.simulated
+
     def ground_truth(self) -> GroundTruthSample | None:
         """Simulation only: the true ball pose. Hardware returns None."""
         self._require("ground_truth()", CONFIGURED_STATES)

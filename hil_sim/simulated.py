@@ -5,11 +5,13 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
+import os
 import typing
 from typing import Any
 
 import numpy as np
 
+from ballplate_common import messages as msgs
 from ballplate_common.camera import StereoCalibration
 from ballplate_common.config import ConfigError
 from ballplate_common.kinematics import JointLimits, rotation_exp
@@ -75,6 +77,7 @@ class SimulatedDriver(RobotDriver):
             .generate_state(2, np.uint64)
         self._spin_drift = config.imperfection("ball.spin_drift_rad_s")
         self._drift = np.eye(3)               # spin drift, accumulated on the physics body frame
+        self._description: msgs.ArmDescriptionMsg | None = None
 
     def _ratio(self, period: float, name: str) -> int:
         k = round(period / self.physics_dt)
@@ -100,6 +103,15 @@ class SimulatedDriver(RobotDriver):
     @property
     def limits(self) -> JointLimits:
         return self.arm.limits
+
+    def _arm_description(self) -> msgs.ArmDescriptionMsg | None:
+        """The station's arm, nominal (the true world's imperfections are not the arm's description)."""
+        if self._description is None:
+            from ballplate_common.arm import station_description
+
+            self._description = station_description(self.station, f"{type(self).__name__}: "
+                                                    f"{os.path.basename(self.station.urdf)}, {self.station.ee_link}")
+        return self._description
 
     @property
     def image_noise_sigma(self) -> float:

@@ -19,3 +19,14 @@ def rerun() -> list[str]:
 
 def ballplate() -> list[str]:
     return console_script("ballplate", "ballplate.cli")
+
+
+def serve_station_arm(node, robot: str = "test rig") -> None:
+    """What a robot process serves before its clock starts: the station's arm description (the servo and the
+    high level wait for it; a test that plays the robot serves it too)."""
+    from ballplate_common import keys
+    from ballplate_common.arm import station_description
+    from ballplate_common.station import StationConfig
+
+    description = station_description(StationConfig(), robot)
+    node.serve(keys.ARM_DESCRIPTION, lambda: description)

@@ -31,7 +31,7 @@ def test_rights_are_derived_from_the_key_table():
     assert [n for n, i in ids.items() if sp in i.publishes] == ["high-level"]
     assert set(ids["robot"].publishes) == {
         f"{ns}/robot/joint_state", f"{ns}/robot/camera/stereo", f"{ns}/robot/camera/calibration",
-        f"{ns}/robot/lifecycle", f"{ns}/sim/ground_truth", f"{ns}/clock/tick", f"{ns}/lifecycle/robot",
+        f"{ns}/robot/arm/description", f"{ns}/robot/lifecycle", f"{ns}/sim/ground_truth", f"{ns}/clock/tick", f"{ns}/lifecycle/robot",
         f"{ns}/status/robot"}
     assert set(ids["servo"].publishes) == {jc, f"{ns}/servo/status", f"{ns}/clock/ack/servo", f"{ns}/lifecycle/servo",
                                            f"{ns}/status/servo"}

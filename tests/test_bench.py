@@ -270,17 +270,17 @@ def test_cpu_figure_interpolates_and_handles_a_process_that_ends_early():
 
 
 def test_realtime_priority_reaches_the_servo_the_robot_and_below_them_the_high_level():
-    from ballplate.commands.bench import _realtime_overrides
+    from ballplate.commands.bench import realtime_overrides
     from services.highlevel.config import HighLevelConfig
 
-    o = _realtime_overrides(50, "1")
+    o = realtime_overrides(50, "1")
     assert o == {"servo": {"realtime_priority": 50, "cpu_affinity": [1]},
                  "robot": {"realtime_priority": 50, "cpu_affinity": [1]},
                  "high-level": {"realtime_priority": 40, "cpu_affinity": [1]},
                  "launcher": {"bus_priority": 50}}            # the in-process router's threads
-    assert _realtime_overrides(5, None)["high-level"] == {"realtime_priority": 1}
-    assert _realtime_overrides(0, None) is None
-    assert "launcher" not in _realtime_overrides(0, "1")
+    assert realtime_overrides(5, None)["high-level"] == {"realtime_priority": 1}
+    assert realtime_overrides(0, None) is None
+    assert "launcher" not in realtime_overrides(0, "1")
     assert HighLevelConfig.from_dict(o["high-level"]).realtime_priority == 40   # the high level takes the keys
     with pytest.raises(Exception, match=r"realtime_priority must be in \[0, 99\]"):
         HighLevelConfig.from_dict({"realtime_priority": 120})

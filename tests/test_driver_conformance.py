@@ -193,6 +193,23 @@ def test_messages_built_from_the_driver_validate(make) -> None:
         assert back == m
 
 
+def test_the_arm_description_is_the_arm_the_driver_drives(make) -> None:
+    """What the services build their kinematics from: a valid message, the driver's joints and limits, and a
+    chain whose plate at the measured posture is where the description says the plate centre is held."""
+    from ballplate_common.arm import ArmSetup
+
+    d = make(images=False)
+    d.configure()
+    desc = d.arm_description()
+    assert desc is not None, "every driver of the project describes its arm"
+    setup = ArmSetup.from_description(msgs.decode(msgs.ArmDescriptionMsg, msgs.encode(desc)))
+    assert tuple(setup.arm.joint_names) == tuple(d.joint_names)
+    assert np.array_equal(setup.arm.limits.upper, d.limits.upper) and \
+        np.array_equal(setup.arm.limits.velocity, d.limits.velocity)
+    q = d.read().position
+    assert np.linalg.norm(setup.arm.world_from_plate(q)[:3, 3] - setup.plate_center) < 1e-3
+
+
 # ----------------------------------------------------------------------------------------- limits
 def test_position_beyond_the_limit_is_clamped_never_executed(make) -> None:
     d = active(make, images=False)

@@ -14,6 +14,7 @@ world: the simulated plate on the measured flange pose, the ball rolling as the 
 """
 from __future__ import annotations
 
+import math
 import re
 import threading
 import time
@@ -126,6 +127,7 @@ test_position_beyond_the_limit_is_clamped_never_executed = \
 test_velocity_beyond_the_limit_is_clamped_and_jumps_are_rate_limited = \
     conformance.test_velocity_beyond_the_limit_is_clamped_and_jumps_are_rate_limited
 test_malformed_commands_are_refused = conformance.test_malformed_commands_are_refused
+test_the_arm_description_is_the_arm_the_driver_drives = conformance.test_the_arm_description_is_the_arm_the_driver_drives
 
 
 def test_holds_when_commands_stop(make) -> None:
@@ -319,6 +321,8 @@ def test_robot_process_runs_the_fr3_and_fails_naming_a_reflex(strict_server) -> 
     assert status == 1
     assert io.joint_states >= 40
     assert any(state == "error" and "FR3 reflex" in detail for state, detail in io.states), io.states
+    # the recovery after it publishes the node's state again: still naming the reflex (the launcher reads it)
+    assert all("FR3 reflex" in detail for state, detail in io.states if state == "error"), io.states
 
 
 # ----------------------------------------------------------------------------------------- over the bus
@@ -393,12 +397,22 @@ def test_mixed_hil_the_plate_follows_the_measured_flange_and_the_ball_rolls(fran
     finally:
         _cleanup(arm)
     d = FrankaDriver(FrankaDriverConfig(robot_address=franka_server.address, world=True, images=True,
-                                        ball_start=(0.03, 0.0)))
+                                        ball_start=(0.03, 0.0), ee_link="fr3_link7"))
     try:
         d.configure()
         d.activate()
         gt = d.ground_truth()
         assert abs(gt.plate_roll) < 2e-3 and abs(gt.plate_pitch) < 2e-3   # level at the usual pose
+        # what the robot process serves the services: the FR3's chain, in the cell's frame, agrees with the
+        # plate the world put on the measured flange
+        from ballplate_common import messages as msgs
+        from ballplate_common.arm import ArmSetup
+
+        setup = ArmSetup.from_description(msgs.decode(msgs.ArmDescriptionMsg, msgs.encode(d.arm_description())))
+        T = setup.arm.world_from_plate(d.read().position)
+        assert np.allclose(T, gt.world_from_plate, atol=1e-3), (T, gt.world_from_plate)
+        assert np.allclose(setup.plate_center, DEFAULT_STATION.plate_center, atol=2e-3)
+        assert setup.arm.joint_names == list(d.joint_names)
         conformance.advance(d, 0.3)
         gt = d.ground_truth()
         assert np.allclose(gt.world_from_plate[:3, 3], DEFAULT_STATION.plate_center, atol=2e-3)
@@ -467,3 +481,40 @@ def test_fr3_kinematics_urdf_agrees_with_the_robots_own_forward_kinematics(frank
             assert np.allclose(link7.world_from_plate(q), T, atol=1e-4), (q, T)
     finally:
         _cleanup(d)
+
+
+# ----------------------------------------------------------------------------------------- ballplate run
+@pytest.mark.e2e
+def test_ballplate_run_drives_the_fr3_cell_and_judges_it_from_the_cells_truth(tmp_path) -> None:
+    """`ballplate run --driver franka --robot-address franka-sim`: the launcher starts a franka-sim of its own,
+    the robot process serves the FR3's description, the servo builds its IK from it and commands the arm, the
+    cell's ground truth (the ball on the plate on the measured flange) is written and the verdict comes from
+    it. What it shows is the wiring, not the control: on this 2-core machine franka-sim does not keep real
+    time beside the stack (docs/DRIVERS.md), so a 2 s cap ends the run before the paper's Test 1 could."""
+    import csv
+    import json
+    import subprocess
+    import sys
+
+    _python()   # skips, saying why, without franka-sim
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "ballplate", "run", "--driver", "franka", "--robot-address",
+                        "franka-sim", "--duration", "2", "--out", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 1, r.stdout + r.stderr          # a cap before done (or the cell failing): not success
+    logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
+    assert "arm: franka: FR3, plate on fr3_link7" in logs["robot"], logs["robot"][-3000:]
+    for service in ("servo", "high-level"):
+        assert "arm from the robot: franka: FR3, plate on fr3_link7, 7 joints" in logs[service], logs[service][-3000:]
+    assert "kinematics: pinocchio" in logs["servo"]
+    n_commands = int(re.search(r"stopped at t=[\d.]+ s: \d+ periods, \d+ frames, (\d+) commands", logs["robot"])[1])
+    assert n_commands > 0                                   # the servo's commands reached the arm
+    rows = list(csv.DictReader(open(out / "ground_truth.csv")))
+    assert len(rows) >= 100                                 # the cell's truth, a row per period
+    report = json.loads((out / "report.json").read_text())
+    goal = report["config"]["goal"]
+    last = rows[-1]
+    truth = math.hypot(float(last["x"]) - goal[0], float(last["y"]) - goal[1])
+    assert report["metrics"]["final_position_error"] == pytest.approx(truth, abs=1e-9)
+    assert report["status"] != "completed"
+    assert not (out / "franka-sim").exists() or "Stopping server" in (out / "franka-sim" / "franka-sim.log").read_text()

@@ -570,8 +570,10 @@ def test_a_plan_that_leaves_the_workspace_is_refused_and_the_ball_held(tmp_path,
             return lambda *a, **k: None
 
     node = StubNode()
-    svc = HighLevelService(HighLevelConfig.from_dict(dict(goal=(-0.05, -0.05), goal_rotation=OBLIQUE,
-                                                          clock="realtime")), node)
+    from ballplate_common.arm import ArmSetup
+
+    cfg = HighLevelConfig.from_dict(dict(goal=(-0.05, -0.05), goal_rotation=OBLIQUE, clock="realtime"))
+    svc = HighLevelService(cfg, node, setup=ArmSetup.from_station(cfg.station))
     svc.core = hl
     for k in range(3):
         svc.frame(None, loop.t + FRAME * (k + 1))

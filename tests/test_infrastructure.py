@@ -170,7 +170,9 @@ def test_a_forged_far_future_joint_state_or_image_does_not_poison_the_high_level
     cfg = HighLevelConfig.from_dict({"clock": "lockstep"})
     node = Node("high-level", BusConfig.from_env()).open()
     try:
-        svc = HighLevelService(cfg, node)
+        from ballplate_common.arm import ArmSetup
+
+        svc = HighLevelService(cfg, node, setup=ArmSetup.from_station(cfg.station))   # no robot to describe it
         names = svc.core.arm.joint_names
         q = [0.0] * len(names)
 

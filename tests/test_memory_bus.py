@@ -16,6 +16,7 @@ import zenoh
 from ballplate_common import keys
 from ballplate_common import messages as m
 from ballplate_common.plate import roll_pitch
+from tests.support import serve_station_arm
 from ballplate_runtime.bus import ROUTER, BusConfig, Event, Node
 from ballplate_runtime.lockstep import LockstepMaster
 from ballplate_runtime.memory_bus import MemoryBus, MemoryNode, intersects
@@ -238,6 +239,7 @@ class Peers:
     def __init__(self, config: ServoConfig | None = None):
         self.bus = MemoryBus()
         self.robot = MemoryNode("robot", self.bus).open()
+        serve_station_arm(self.robot)
         self.highlevel = MemoryNode("highlevel", self.bus).open()
         self.participants: list[Event] = []
         self.robot.watch_liveliness(keys.CLOCK_PARTICIPANT, self.participants.append)
@@ -333,6 +335,7 @@ def test_lockstep_master_and_servo_thread_on_one_memory_bus():
     """The lockstep protocol itself over the memory bus: the servo's main loop in its own thread."""
     bus = MemoryBus()
     robot = MemoryNode("robot", bus).open()
+    serve_station_arm(robot)
     master = LockstepMaster(robot, stall_timeout=20.0)
     robot.subscribe(keys.JOINT_COMMAND)
     js_pub = robot.publisher(keys.JOINT_STATE)
@@ -373,6 +376,7 @@ def test_high_level_routing_on_a_memory_bus(tmp_path):
     calib = StereoRigConfig(width=64, height=48).build()
     bus = MemoryBus()
     robot = MemoryNode("robot", bus).open()
+    serve_station_arm(robot)
     robot.subscribe(keys.HIGHLEVEL_STATUS)
     robot.subscribe(keys.CLOCK_ACK, wildcard=True)
     node = MemoryNode("high-level", bus).open()

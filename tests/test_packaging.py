@@ -29,7 +29,8 @@ from tests.test_launcher import fake  # noqa: F401  (the stand-in service fixtur
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 PROJECT = PYPROJECT["project"]
-HEAVY = ("pybullet", "pybullet_data", "rerun", "matplotlib")   # what the sim and viz extras bring
+HEAVY = ("pybullet", "pybullet_data", "rerun", "matplotlib", "pinocchio")   # what the sim, viz, kinematics
+                                                                            # extras bring
 
 
 def _names(reqs: list[str]) -> set[str]:
@@ -150,8 +151,9 @@ def test_without_the_extras_the_arm_model_is_the_bundled_urdf():
 
 @pytest.mark.e2e
 def test_the_servo_runs_without_pybullet_rerun_or_matplotlib(zenoh_router, tmp_path):
-    """`ballplate service servo` in a process where the sim and viz extras cannot be imported: it registers with
-    the clock, computes its IK from the bundled URDF and commands the joints, like the full install."""
+    """`ballplate service servo` in a process where the sim, viz and kinematics extras cannot be imported: it
+    takes the arm the robot (here the rig) describes, registers with the clock, computes its IK with the numpy
+    chain (no Pinocchio) and commands the joints, like the full install."""
     import numpy as np
 
     from ballplate_common import messages as m
@@ -188,6 +190,7 @@ def test_the_servo_runs_without_pybullet_rerun_or_matplotlib(zenoh_router, tmp_p
     out = (tmp_path / "servo.log").read_text()
     assert proc.returncode == 0, out
     assert "Traceback" not in out and "loaded: []" in out, out
+    assert "kinematics: numpy (pinocchio not usable" in out, out
 
 
 def test_a_run_without_the_viz_extra_says_which_extra_in_one_line(tmp_path):

@@ -326,3 +326,34 @@ def test_realtime_stall_is_logged_and_lived_through_without_a_burst(tmp_path, ca
     gt = read_ground_truth(tmp_path / "ground_truth.csv")
     assert len(gt) == 61 and np.allclose(np.diff(gt.t), PERIOD)   # ... with a row per period, from t = 0
     assert gt.t[0] == 0.0
+
+
+def test_a_failed_driver_keeps_the_reason_in_every_later_lifecycle_message() -> None:
+    """The driver fails mid-run and is recovered (on_error: unconfigured): the node's error state is published
+    again on that change, and must still say why (the launcher names the cause from the latest message)."""
+    from hil_sim.kinematic_robot.driver import KinematicRobotDriver
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.process.io import LoopIO
+    from hil_sim.process.loop import RobotLoop
+
+    class Failing(KinematicRobotDriver):
+        def _step(self, dt: float) -> None:
+            if self.now() >= 0.2:
+                raise RuntimeError("encoder cable cut")
+            super()._step(dt)
+
+    class Capture(LoopIO):
+        def __init__(self) -> None:
+            self.states: list[tuple[str, str, str]] = []
+
+        def lifecycle(self, driver_msg, node_msg) -> None:
+            self.states.append((node_msg.state, node_msg.detail, driver_msg.state if driver_msg else ""))
+
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "duration": 1.0, "hold_tilt": [0.0, 0.0],
+                                        "publish_images": False})
+    io = Capture()
+    loop = RobotLoop(Failing(cfg.driver_settings()), cfg, io)
+    assert loop.run() == 1
+    errors = [(d, drv) for s, d, drv in io.states if s == "error"]
+    assert len(errors) >= 2 and {drv for _, drv in errors} >= {"error", "unconfigured"}, io.states
+    assert all("encoder cable cut" in d for d, _ in errors), io.states

@@ -88,6 +88,22 @@ def test_process_configs_carry_the_scenario(tmp_path):
     assert again == cfg
 
 
+def test_the_fr3_run_is_a_mixed_hil_cell_on_its_own_clock(tmp_path):
+    """--driver franka: the robot process drives the FR3 with the world simulated on its flange (plate, ball,
+    cameras), in realtime; franka-sim reports link 7's frame as O_T_EE, a real FR3 (EE = flange) link 8's."""
+    from hil_sim.franka_robot.config import FrankaDriverConfig
+
+    for address, host, ee in (("franka-sim", "franka-sim", "fr3_link7"), ("172.16.0.2:1337", "172.16.0.2", "fr3_link8"),
+                              ("fr3.lab", "fr3.lab", "fr3_link8")):
+        cfg = RunConfig.build("paper-test-1", driver="franka", clock="realtime", robot_address=address, ball="marked")
+        robot = cfg.process_configs(str(tmp_path))["robot"]
+        assert robot["driver"] == "franka" and robot["clock"] == "realtime"
+        assert robot["driver_config"] == {"world": True, "images": True, "robot_address": host, "ee_link": ee,
+                                          "ball_pattern": "coded"}
+        FrankaDriverConfig.from_dict({**robot["driver_config"], "realism": robot["realism"]})   # it loads
+        assert RunConfig.from_dict(json.loads(json.dumps(cfg.as_dict()))) == cfg
+
+
 def test_custom_needs_everything_and_validates():
     with pytest.raises(ScenarioError, match="--start, --goal, --goal-rotation"):
         RunConfig.build("custom")

@@ -20,6 +20,7 @@ from ballplate_common.plate import roll_pitch
 from services.servo.config import ConfigError, ServoConfig
 from ballplate_runtime.tick_guard import TickGuard
 from services.servo.service import DeadlineTimer, ServoCore
+from tests.support import serve_station_arm
 
 DT = 0.005
 
@@ -292,6 +293,7 @@ class LockstepRig:
         self.arm = arm
         self.node = Node(name, BusConfig.from_env()).open()
         self.master = LockstepMaster(self.node, stall_timeout=20.0)
+        serve_station_arm(self.node)
         self.js_pub = self.node.publisher(keys.JOINT_STATE)
         self.sp_pub = self.node.publisher(keys.PLATE_SETPOINT)
         self.node.subscribe(keys.JOINT_COMMAND)

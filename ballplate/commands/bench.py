@@ -67,7 +67,10 @@ def _figures() -> tuple[str, ...]:
     return (*FIGURES, *OPTIONAL_FIGURES)
 
 
-def _realtime_overrides(priority: int, cpus: str | None) -> dict | None:
+def realtime_overrides(priority: int, cpus: str | None = None) -> dict | None:
+    """Per-process config for realtime priorities (``--realtime-priority``) and CPU affinity (``--cpus``):
+    the robot and the servo at ``priority``, the high level (their consumer) 10 below, the launcher's router
+    at ``priority``; None when neither is asked for."""
     from ballplate.cli import UserError
 
     if not 0 <= priority <= 99:
@@ -101,7 +104,7 @@ def run(args) -> int:
         only = bench.parse_only(args.only) if args.only is not None else None
     except ValueError as exc:
         raise UserError(f"--only: {exc}") from None
-    overrides = _realtime_overrides(args.realtime_priority, args.cpus)
+    overrides = realtime_overrides(args.realtime_priority, args.cpus)
     result = bench.run_bench(quick=args.quick, runs_dir=runs, progress=sys.stderr, only=only,
                              realtime_overrides=overrides)
     text = json.dumps(result, indent=None if args.json else 2)

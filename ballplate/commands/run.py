@@ -24,8 +24,13 @@ def add_stack_arguments(p: argparse.ArgumentParser, *, clock: bool = True, durat
     p.add_argument("--driver", default="pybullet", metavar="DRIVER",
                    help=f"the robot: {', '.join(DRIVERS)} (simulated; default pybullet) or module:Class, a "
                         f"RobotDriver subclass of your own (importable; checked before anything starts)")
+    p.add_argument("--robot-address", metavar="HOST", default=None,
+                   help="--driver franka: the FR3 to drive, HOST[:1337] (its FCI address), or franka-sim (start "
+                        "franka-sim on this machine for the run); plate, ball and cameras are simulated on the "
+                        "arm's measured flange (mixed HIL, realtime)")
     if clock:
-        p.add_argument("--clock", choices=list(CLOCKS), default="lockstep", help="default lockstep")
+        p.add_argument("--clock", choices=list(CLOCKS), default=None,
+                       help="default lockstep (realtime with --driver franka: the arm keeps its own clock)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of every random source (default 0)")
     if duration:
         p.add_argument("--duration", type=float, metavar="S", help="cap on simulated time, s")
@@ -101,23 +106,23 @@ def default_ball(ball: str | None, clock: str) -> str:
 def config_from_args(args: argparse.Namespace, *, clock: str | None = None) -> RunConfig:
     """The RunConfig the options describe; a bad value is a UserError (one line, exit 2)."""
     check_out_dir(args.out)
+    clock = clock or getattr(args, "clock", None) or ("realtime" if args.driver == "franka" else "lockstep")
     calibration = load_calibration(getattr(args, "calibration", None))
     try:
         from ballplate.lab.faults import check_faults
 
         specs = [FaultSpec.parse(f) for f in args.fault]
-        check_faults(specs, clock or getattr(args, "clock", "lockstep"))
+        check_faults(specs, clock)
         return RunConfig.build(
             args.scenario, controller=args.controller, planner=args.planner,
             start=parse_point(args.start, "--start") if args.start is not None else None,
             goal=parse_point(args.goal, "--goal") if args.goal is not None else None,
             goal_rotation=parse_rotation(args.goal_rotation) if args.goal_rotation is not None else None,
-            driver=args.driver, clock=clock or getattr(args, "clock", "lockstep"), seed=args.seed,
+            driver=args.driver, clock=clock, seed=args.seed, robot_address=args.robot_address or "",
             duration=getattr(args, "duration", None), out_dir=args.out or "",
             faults=specs, realism=args.realism, perturb=args.perturb,
             tolerance_mm=getattr(args, "tolerance_mm", None), tolerance_rad=getattr(args, "tolerance_rad", None),
-            calibration=calibration, ball=default_ball(getattr(args, "ball", None), clock or getattr(args, "clock",
-                                                                                               "lockstep")))
+            calibration=calibration, ball=default_ball(getattr(args, "ball", None), clock))
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
 
@@ -138,6 +143,10 @@ def register(sub) -> None:
                         "options on the command line override it")
     p.add_argument("--print-config", action="store_true",
                    help="print the effective options as a TOML run file and exit")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                   help="realtime: run the robot's and the servo's loops and the bus under SCHED_FIFO at N (the "
+                        "high level at N-10; --driver franka: the 1 kHz loop at N+15 and franka-sim at N+20); "
+                        "needs root or CAP_SYS_NICE, else each process says so and runs normally (default 0: off)")
     p.add_argument("--calibrate", action="store_true",
                    help="first calibrate the (simulated) stereo head as `ballplate calibrate` does, with this "
                         "run's realism, seed and driver, and let the vision use that calibration "
@@ -202,12 +211,32 @@ def write_calibration(run_dir: Path, cal) -> None:
          "nominal_error_vs_truth": cal.nominal_errors, "skipped": cal.skipped}, indent=2) + "\n")
 
 
+def priorities(cfg: RunConfig, priority: int) -> dict:
+    """``--realtime-priority``'s Launcher arguments (per-process overrides, the router's and franka-sim's)."""
+    from ballplate.commands.bench import realtime_overrides
+
+    if not 0 <= priority <= 79:
+        raise UserError(f"--realtime-priority {priority}: must be 0 (off) to 79 (the FR3's loop runs 20 above it)")
+    if not priority:
+        return {}
+    if cfg.clock != "realtime":
+        raise UserError("--realtime-priority is for realtime runs (--clock realtime)")
+    overrides = realtime_overrides(priority) or {}
+    bus = overrides.pop("launcher", {}).get("bus_priority", 0)
+    out: dict = {"overrides": overrides, "bus_priority": bus}
+    if cfg.driver == "franka":   # the arm's own loop above everything; franka-sim stands in for its controller
+        overrides["robot"]["driver_config"] = {**cfg.driver_config(), "loop_priority": priority + 15}
+        out["franka_sim_priority"] = priority + 20
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from ballplate.launcher import Launcher, summary_lines
 
     if getattr(args, "calibrate", False):
         check_calibrate(args)
     cfg = config_from_args(args)
+    launcher_priorities = priorities(cfg, args.realtime_priority)   # its mistakes exit 2 before anything runs
     if args.print_config:
         from ballplate.run_file import effective, to_toml
 
@@ -219,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
         if done is None:
             return 1
         cfg, cal = done
-    res = Launcher(cfg, secure=getattr(args, "secure", False)).run()
+    res = Launcher(cfg, secure=getattr(args, "secure", False), **launcher_priorities).run()
     if cal is not None:
         write_calibration(res.run_dir, cal)
     out = sys.stdout if res.exit_code == 0 else sys.stderr

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,25 @@ FR3_DDQ_MAX = (10.0,) * 7                                                       
 FR3_DDDQ_MAX = (5000.0,) * 7                                                    # rad/s^3
 FR3_TAU_MAX = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)                       # N m
 FR3_JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
+FR3_LINKS = ("fr3_link7", "fr3_link8")    # the links an EE frame may be reported in (fr3_kinematics.urdf)
+FR3_KINEMATICS_URDF = Path(__file__).with_name("fr3_kinematics.urdf")
+
+
+def fr3_description(home_q: Any, tool: np.ndarray, ee_link: str = "fr3_link8",
+                    world_from_base: np.ndarray | None = None, stamp: float = 0.0):
+    """The FR3 as the services model it (``ArmDescription``): the checked kinematic chain, the plate on
+    ``ee_link`` through ``tool``, the base in the world, the datasheet limits, and ``home_q`` as the posture
+    whose plate centre the servo holds."""
+    from ballplate_common.arm import ArmSetup, kinematic_urdf
+    from ballplate_common.kinematics import ArmModel
+
+    text = kinematic_urdf(FR3_KINEMATICS_URDF.read_text())
+    base = np.eye(4) if world_from_base is None else np.asarray(world_from_base, float)
+    arm = ArmModel(FR3_KINEMATICS_URDF, ee_link, tool, base, urdf_text=text)
+    arm.limits = fr3_limits()
+    home = np.asarray(home_q, float)
+    setup = ArmSetup(arm, arm.world_from_plate(home)[:3, 3].copy(), home, f"franka: FR3, plate on {ee_link}")
+    return setup.describe(text, stamp)
 
 
 def fr3_limits():
@@ -42,6 +62,9 @@ class FrankaDriverConfig(DriverConfig):
     tool_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)           # m, plate frame in the flange frame
     tool_rpy: tuple[float, float, float] = (math.pi, 0.0, 0.0)       # a bracket turning the plate over: at
                                      # Franka's usual pose (flange facing down) the plate is level, face up
+    ee_link: str = "fr3_link8"       # the link of fr3_kinematics.urdf whose frame O_T_EE reports: the flange
+                                     # (fr3_link8) on an FR3 whose EE frame is set to identity in Desk;
+                                     # franka-sim 1.1.7 reports link 7's frame ("fr3_link7")
     robot_address: str = "127.0.0.1"
     realtime: bool = False           # True: libfranka's kEnforce (needs a PREEMPT_RT kernel); False: kIgnore
     velocity_scale: float = 0.95     # of FR3_DQ_MAX, the 1 kHz generator's velocity bound
@@ -64,6 +87,8 @@ class FrankaDriverConfig(DriverConfig):
                              f"(libfranka uses port 1337), got {self.robot_address!r}")
         if self.images and not self.world:
             raise ValueError("the franka driver has no camera: images need the simulated head (world: true)")
+        if self.ee_link not in FR3_LINKS:
+            raise ValueError(f"ee_link must be one of {', '.join(FR3_LINKS)} (got {self.ee_link!r})")
         if not 0 <= self.loop_priority <= 99:
             raise ValueError("loop_priority must be in [0, 99]")
 

@@ -99,6 +99,21 @@ class FrankaDriver(RobotDriver):
     def limits(self) -> JointLimits:
         return self._limits
 
+    def _arm_description(self):
+        """The FR3 with the plate on its EE frame through ``tool``, from the posture measured at configure (the
+        plate's centre stays where it was then); in a mixed-HIL cell the base where the cell put it."""
+        from ballplate_common.kinematics import rpy_matrix
+
+        from .config import fr3_description
+
+        tool = np.eye(4)
+        tool[:3, :3] = rpy_matrix(*self.config.tool_rpy)
+        tool[:3, 3] = self.config.tool_xyz
+        with self._lock:
+            q = list(self._shm[C.S_Q:C.S_Q + 7])
+        base = self._flange.base if self._flange is not None else None
+        return fr3_description(q, tool, self.config.ee_link, base, stamp=self._now())
+
     @property
     def fault(self) -> FrankaFault | None:
         return self._fault
@@ -282,6 +297,10 @@ class FrankaDriver(RobotDriver):
         n = int(round((t - w.now()) / w.physics_dt))
         if n > 0:
             w.step(n * w.physics_dt)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.world is not None
 
     def ground_truth(self):
         self._require("ground_truth()", ("inactive", "active"))

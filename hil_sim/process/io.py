@@ -23,6 +23,9 @@ class LoopIO:
     def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
         pass
 
+    def arm_description(self, msg: msgs.ArmDescriptionMsg | None) -> None:
+        """The driver's arm, once configured (None: the driver does not describe it)."""
+
     def joint_state(self, msg: msgs.JointState) -> None:
         pass
 
@@ -82,6 +85,9 @@ class ZenohIO(LoopIO):
         self._gt = node.publisher(keys.GROUND_TRUTH)
         self._calibration: msgs.StereoCalibrationMsg | None = None
         node.serve(keys.STEREO_CALIBRATION, lambda: self._calibration)
+        self._arm_pub = node.publisher(keys.ARM_DESCRIPTION)
+        self._arm: msgs.ArmDescriptionMsg | None = None
+        node.serve(keys.ARM_DESCRIPTION, lambda: self._arm)
         from ballplate_runtime.status import LatchedStatus
 
         self.latched = LatchedStatus(node, config.name, config.clock)   # `ballplate status`; counters: run()
@@ -131,6 +137,15 @@ class ZenohIO(LoopIO):
     def calibration(self, msg: msgs.StereoCalibrationMsg) -> None:
         self._calibration = msg
         self._cal.put(msg)
+
+    def arm_description(self, msg: msgs.ArmDescriptionMsg | None) -> None:
+        if msg is None:
+            log.warning("the driver does not describe its arm: the services need arm_source \"station\"")
+            return
+        self._arm = msg
+        self._arm_pub.put(msg)
+        log.info("arm: %s, %d joints, plate on %s, centre %s", msg.robot, len(msg.joint_names), msg.ee_link,
+                 [round(v, 4) for v in msg.plate_center])
 
     def joint_state(self, msg: msgs.JointState) -> None:
         self._js.put(msg)

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from ballplate_common import messages as msgs
+from ballplate_common.arm import ArmSetup
 from ballplate_runtime.realtime import gc_step
 from ballplate_runtime.timing_log import TimingLog
 from hil_sim.driver import CommandError, DriverError, LifecycleError, RobotDriver, StereoFrame
@@ -67,6 +68,7 @@ class RobotLoop:
         self.stop = stop or threading.Event()
         self.stats = LoopStats()
         self._node_state: msgs.LifecycleStateName = "unconfigured"
+        self._node_detail = ""                # why the node is in its state (kept in every publication)
         self._seq_life = 0
         self._hold_q: np.ndarray | None = None
         self._writer: GroundTruthWriter | None = None
@@ -80,6 +82,7 @@ class RobotLoop:
         self.sleep: Callable[[float], bool] = self.stop.wait       # sleep; True if stopped meanwhile
         # safe state (the bus is gone): the driver side owns safety, as a real robot controller does
         self._safe: dict[str, Any] | None = None
+        self._arm: ArmSetup = ArmSetup.from_station(config.station)   # run(): the driver's own, once configured
         self._safe_tilt: np.ndarray | None = None
         self._safe_q: np.ndarray | None = None
         self._commands: CommandStream | None = None     # realtime: the servo's commands, resampled per period
@@ -107,17 +110,19 @@ class RobotLoop:
             return t_driver
         return self._wall - (self.driver.now() - t_driver)
 
-    def _publish_lifecycle(self, detail: str = "") -> None:
+    def _publish_lifecycle(self) -> None:
+        """The node's state with the detail it was entered with (a later publication, e.g. the driver's own
+        change during error recovery, must not erase why the node is in ``error``), and the driver's."""
         self._seq_life += 1
         stamp = self._stamp()
         node_msg = msgs.LifecycleState(stamp=stamp, seq=self._seq_life, node=self.cfg.name, state=self._node_state,
-                                       detail=detail[:200])
+                                       detail=self._node_detail[:200])
         self.io.lifecycle(self.driver.lifecycle_msg(stamp, self.cfg.name, self._seq_life), node_msg)
 
     def _set_node_state(self, state: msgs.LifecycleStateName, detail: str = "") -> None:
         if state != self._node_state:
-            self._node_state = state
-            self._publish_lifecycle(detail)
+            self._node_state, self._node_detail = state, detail
+            self._publish_lifecycle()
 
     # -------------------------------------------------------------- run
     def run(self) -> int:
@@ -128,8 +133,13 @@ class RobotLoop:
         try:
             self._publish_lifecycle()
             d.configure()
+            description = d.arm_description()
+            self.io.arm_description(description)   # before the clock starts: the servo builds its IK on it
+            # the safe state's leveling and hold_tilt use the same arm
+            self._arm = ArmSetup.from_description(description) if description is not None \
+                else ArmSetup.from_station(cfg.station)
             self._set_node_state("inactive")
-            if cfg.out_dir is not None and d.simulated:
+            if cfg.out_dir is not None and d.has_ground_truth:
                 self._writer = GroundTruthWriter(Path(cfg.out_dir) / "ground_truth.csv")
             if cfg.hold_tilt is not None:
                 self._hold_q = self._solve_hold(cfg.hold_tilt)
@@ -207,12 +217,10 @@ class RobotLoop:
             self.io.close()
 
     def _solve_hold(self, tilt: tuple[float, float]) -> np.ndarray:
-        st = self.cfg.station
-        arm = st.arm_model()
-        home = np.array(st.home_q, float)
-        res = arm.solve_plate_orientation(tuple(tilt), self.driver.read().position, np.array(st.plate_center),
-                                          q_comfort=home, max_iterations=200, position_tolerance=1e-9,
-                                          rotation_tolerance=1e-9)
+        a = self._arm
+        res = a.arm.solve_plate_orientation(tuple(tilt), self.driver.read().position, a.plate_center,
+                                            q_comfort=a.home, max_iterations=200, position_tolerance=1e-9,
+                                            rotation_tolerance=1e-9)
         if res.position_error > 1e-6 or res.rotation_error > 1e-6:
             raise DriverError(f"hold_tilt {tilt} is not reachable")
         return res.q
@@ -275,7 +283,7 @@ class RobotLoop:
             q = np.asarray(self.driver.read().position, float)
             from ballplate_common.plate import roll_pitch
 
-            self._safe_tilt = np.array(roll_pitch(self.cfg.station.arm_model().world_from_plate(q)[:3, :3]), float)
+            self._safe_tilt = np.array(roll_pitch(self._arm.arm.world_from_plate(q)[:3, :3]), float)
             self._safe_q = q
             log.error("safe state at t=%.3f: %s; leveling the plate and holding it%s", t, reason,
                       ", simulated time pauses once level" if self.cfg.clock == "lockstep" else "")
@@ -304,10 +312,9 @@ class RobotLoop:
         step = self.LEVEL_RATE * self.cfg.period
         self._safe_tilt = tilt = np.zeros(2) if n <= step else tilt * (1.0 - step / n)
         if n > 0.0:
-            st = self.cfg.station
-            res = st.arm_model().solve_plate_orientation(
-                (float(tilt[0]), float(tilt[1])), self._safe_q, np.array(st.plate_center),
-                q_comfort=np.array(st.home_q, float), max_iterations=50)
+            a = self._arm
+            res = a.arm.solve_plate_orientation((float(tilt[0]), float(tilt[1])), self._safe_q, a.plate_center,
+                                                q_comfort=a.home, max_iterations=50)
             self._safe_q = res.q
         try:
             self.driver.write(self._safe_q, None)

@@ -18,6 +18,7 @@ from ballplate_common.control import PAPER_PID_GAINS, TRACKING_GAINS
 from ballplate_common.params import BallPlateParams
 from ballplate_common.rotations import rotation_from_row_major
 from ballplate_common.station import StationConfig
+from ballplate_runtime.arm_source import ArmSource
 
 IDENTITY9: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
@@ -106,6 +107,9 @@ class HighLevelConfig:
     exit_when_done: bool = False          # leave when the maneuver is done: exit 0; stopped (SIGTERM) earlier or
                                           # max_duration reached first: exit 1 (compose's --exit-code-from sees it)
     max_duration: float = 0.0             # s of bus time after the first frame to give up (0: no cap)
+    arm_source: ArmSource = "robot"       # the arm's kinematics and plate centre: the robot process's
+                                          # description ("robot"), or `station` below ("station")
+    arm_timeout: float = 60.0             # s (wall) to wait for the robot's description before giving up
     station: StationConfig = field(default_factory=StationConfig)
     params: BallPlateParams = field(default_factory=BallPlateParams)
     bus: dict[str, Any] = field(default_factory=dict)
@@ -113,7 +117,7 @@ class HighLevelConfig:
     def __post_init__(self) -> None:
         for n in ("max_tilt", "orientation_tolerance", "frame_period", "coast_limit", "acquire_speed",
                   "acquire_position_std", "settle_time", "settle_speed", "settle_tolerance", "settle_timeout",
-                  "calibration_timeout", "resume_max_gap"):
+                  "calibration_timeout", "resume_max_gap", "arm_timeout"):
             positive(n, getattr(self, n))
         if self.max_tilt > math.radians(30):
             raise ConfigError("max_tilt must be <= 30 deg")

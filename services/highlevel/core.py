@@ -31,6 +31,7 @@ import numpy as np
 from ballplate_common import messages as msgs
 from ballplate_common.camera import StereoCalibration
 from ballplate_common.control import IPBC, PID, IPBCGains, PIDGains, allocate, force_from_tilt
+from ballplate_common.arm import ArmSetup
 from ballplate_common.kinematics import ArmModel
 from ballplate_common.plate import roll_pitch
 from ballplate_common.rotations import geodesic_distance
@@ -81,13 +82,19 @@ class HighLevel:
     last_stamp = StateView("stamp")   # frame clock (bus clock; realtime: our arrival clock)
 
     def __init__(self, config: HighLevelConfig, vision_factory: Callable[[StereoCalibration], Vision] | None = None,
-                 arm: ArmModel | None = None):
+                 arm: ArmModel | None = None, setup: ArmSetup | None = None):
+        """``setup``: the arm (the service passes the robot's description); else ``arm`` with the station's
+        plate centre; else the station's arm."""
         self.cfg = config
         self.params = config.params
         self.M = config.params.reduced_mass
-        self.arm = arm or config.station.arm_model()
+        if setup is None:
+            st = config.station
+            setup = ArmSetup(arm, np.asarray(st.plate_center, float), np.asarray(st.home_q, float), "given") \
+                if arm is not None else ArmSetup.from_station(st)
+        self.arm = setup.arm
         self.nominal_world_from_plate = np.eye(4)
-        self.nominal_world_from_plate[:3, 3] = config.station.plate_center
+        self.nominal_world_from_plate[:3, 3] = setup.plate_center
         self.vision_factory = vision_factory or _default_vision(config)
         self.calibration: StereoCalibration | None = None
         g = config.controller_gains

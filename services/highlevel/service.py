@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ballplate_runtime.arm_source import ArmSourceError, arm_setup
 from ballplate_runtime.bus import ROUTER, Event, Node, service_node
 from ballplate_runtime.diskio import DISK_FULL, is_disk_full
 from ballplate_runtime.lockstep import LockstepParticipant
 from ballplate_runtime.status import LatchedStatus
 from ballplate_common import keys
 from ballplate_common import messages as msgs
+from ballplate_common.arm import ArmSetup
 from ballplate_runtime.realtime import apply_scheduling, end_gc, gc_step, pace_gc, single_thread_opencv
 from ballplate_runtime.tick_guard import TickGuard
 from ballplate_runtime.timing_log import TimingLog
@@ -39,9 +41,15 @@ class HighLevelService:
     published them before the tick), the latest joint state stamped at or before them, and servo statuses
     stamped before t_k; outputs are published, then the tick is acked."""
 
-    def __init__(self, config: HighLevelConfig, node: Node):
+    def __init__(self, config: HighLevelConfig, node: Node, setup: ArmSetup | None = None,
+                 stop: threading.Event | None = None):
+        """``setup`` None: the arm from ``config.arm_source`` (the robot's description: asked for here, before
+        joining the clock; raises :class:`ArmSourceError` when it does not come)."""
         self.cfg, self.node = config, node
-        self.core = HighLevel(config)
+        if setup is None:
+            setup = arm_setup(node, config.arm_source, config.station, timeout=config.arm_timeout, logger=log,
+                              stop=stop, engine="numpy")   # it only needs the plate's pose
+        self.core = HighLevel(config, setup=setup)
         self.guard = TickGuard(logger=log)
         self.core.external_rejections = lambda: self.node.rejections.total + self.guard.rejected
         if config.calibration is None:
@@ -309,7 +317,11 @@ class HighLevelService:
 def run(config: HighLevelConfig) -> int:
     with service_node(config.name, config.bus_config(), log) as (node, stop):
         single_thread_opencv(log)
-        service = HighLevelService(config, node)
+        try:
+            service = HighLevelService(config, node, stop=stop)
+        except ArmSourceError as exc:
+            log.error("%s", exc)
+            return 1
         apply_scheduling(log, "high-level", priority=config.realtime_priority, cpus=config.cpu_affinity,
                          clock=config.clock)
         pace_gc(log, every=50, full_every=50 * 60)   # frames come at 50 Hz: ~1 s and ~1 min

@@ -9,6 +9,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from ballplate_common.kinematics import Engine
+from ballplate_runtime.arm_source import ArmSource
 from ballplate_runtime.bus import BusConfig, bus_from_dict  # noqa: F401  (re-exported: bus_from_dict)
 from ballplate_common.config import ClockKind, ConfigError, config_from_dict, positive  # noqa: F401  (re-exported)
 from ballplate_common.params import BallPlateParams
@@ -53,13 +55,19 @@ class ServoConfig:
     stats_file: str = ""                   # at exit, write rejection counters here (ballplate_runtime.stats; "": off)
     realtime_priority: int = 0             # realtime: the loop under SCHED_FIFO at this priority (1-99; 0: off)
     cpu_affinity: tuple[int, ...] | None = None   # realtime: pin the process to these CPUs (None: off)
+    arm_source: ArmSource = "robot"        # the arm's kinematics, plate centre and home: the robot process's
+                                           # description ("robot"), or `station` below ("station")
+    arm_timeout: float = 60.0              # s (wall) to wait for the robot's description before giving up
+    kinematics: Engine = "auto"            # the IK's pose and Jacobian: "pinocchio" (the kinematics extra),
+                                           # "numpy" (this project's chain), "auto" (pinocchio when installed)
     station: StationConfig = field(default_factory=StationConfig)
     params: BallPlateParams = field(default_factory=BallPlateParams)
     bus: dict[str, Any] = field(default_factory=dict)   # BusConfig overrides (endpoints, namespace, ...)
 
     def __post_init__(self) -> None:
         for n in ("rate_hz", "watchdog_timeout", "max_tilt", "reject_tilt", "reject_rate", "max_tilt_rate",
-                  "level_rate", "max_tilt_accel", "max_stamp_lead", "joint_velocity_scale", "max_joint_velocity"):
+                  "level_rate", "max_tilt_accel", "max_stamp_lead", "joint_velocity_scale", "max_joint_velocity",
+                  "arm_timeout"):
             positive(n, getattr(self, n))
         if self.reject_tilt < self.max_tilt:
             raise ConfigError("reject_tilt must be >= max_tilt")

@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import queue
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ballplate_runtime.arm_source import ArmSourceError, arm_setup
 from ballplate_runtime.bus import ROUTER, Node, service_node
 from ballplate_runtime.timing_log import TimingLog
 from ballplate_runtime.lockstep import LockstepParticipant
@@ -31,6 +33,7 @@ from ballplate_runtime.realtime import apply_scheduling, end_gc, gc_step, pace_g
 from ballplate_runtime.tick_guard import TickGuard
 from ballplate_common import keys
 from ballplate_common import messages as msgs
+from ballplate_common.arm import ArmSetup
 from ballplate_common.kinematics import ArmModel
 from ballplate_common.plate import roll_pitch, rot_y
 
@@ -54,13 +57,18 @@ class ServoCore:
     whatever the arrival order.
     """
 
-    def __init__(self, config: ServoConfig, arm: ArmModel | None = None):
+    def __init__(self, config: ServoConfig, arm: ArmModel | None = None, setup: ArmSetup | None = None):
+        """``setup``: the arm to drive (the service passes the robot's description); else ``arm`` with the
+        station's plate centre and home posture; else the station's arm."""
         self.cfg = config
-        self.arm = arm or config.station.arm_model()
-        self.center = np.asarray(config.station.plate_center, float)
-        self.home = np.asarray(config.station.home_q, float)
+        if setup is None:
+            st = config.station
+            setup = ArmSetup(arm, np.asarray(st.plate_center, float), np.asarray(st.home_q, float), "given") \
+                if arm is not None else ArmSetup.from_station(st)
+        self.setup = setup
+        self.arm, self.center, self.home = setup.arm, setup.plate_center, setup.home
         if len(self.home) != self.arm.dof:
-            raise ValueError(f"station home posture has {len(self.home)} joints, the arm {self.arm.dof}")
+            raise ValueError(f"home posture has {len(self.home)} joints, the arm {self.arm.dof}")
         lim = self.arm.limits
         self.q_lo = lim.lower + config.joint_position_margin
         self.q_hi = lim.upper - config.joint_position_margin
@@ -333,9 +341,15 @@ class DeadlineTimer:
 class ServoService:
     """The servo on the bus: subscriptions, the tick source (lockstep or realtime timer), publications."""
 
-    def __init__(self, config: ServoConfig, node: Node):
+    def __init__(self, config: ServoConfig, node: Node, setup: ArmSetup | None = None,
+                 stop: threading.Event | None = None):
+        """``setup`` None: the arm from ``config.arm_source`` (the robot's description: asked for here, before
+        joining the clock; raises :class:`ArmSourceError` when it does not come)."""
         self.cfg, self.node = config, node
-        self.core = ServoCore(config)
+        if setup is None:
+            setup = arm_setup(node, config.arm_source, config.station, timeout=config.arm_timeout, logger=log,
+                              stop=stop, engine=config.kinematics)
+        self.core = ServoCore(config, setup=setup)
         node.subscribe(keys.PLATE_SETPOINT)
         node.subscribe(keys.JOINT_STATE)
         self.cmd_pub = node.publisher(keys.JOINT_COMMAND)
@@ -441,7 +455,11 @@ class ServoService:
 def run(config: ServoConfig) -> int:
     """Run the servo until SIGINT/SIGTERM; always closes the session."""
     with service_node(config.name, config.bus_config(), log) as (node, stop):
-        service = ServoService(config, node)
+        try:
+            service = ServoService(config, node, stop=stop)
+        except ArmSourceError as exc:
+            log.error("%s", exc)
+            return 1
         log.info("servo up (%s, %.0f Hz, watchdog %.0f ms, max tilt %.1f deg)", config.clock, config.rate_hz,
                  config.watchdog_timeout * 1e3, math.degrees(config.max_tilt))
         apply_scheduling(log, "servo", priority=config.realtime_priority, cpus=config.cpu_affinity,

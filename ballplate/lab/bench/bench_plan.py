@@ -16,6 +16,7 @@ class BenchPlan:
     highlevel_frames: int = 400
     plans: int = 30
     driver_steps: int = 400            # 5 ms periods per driver of kinematic_step_ms (2 s simulated)
+    ik_solves: int = 2000              # servo IK solves per engine and arm (servo_ik_us)
     realtime_s: float = 60.0           # simulated (bus-clock) s of the realtime run
     realtime_wall_s: float = 110.0     # its wall cap
     lockstep_s: float = 30.0           # cap of simulated s per lockstep run (ends earlier when done)
@@ -33,6 +34,6 @@ class BenchPlan:
 
 FULL = BenchPlan()
 QUICK = BenchPlan(rtt_small=300, rtt_image=30, render=30, vision_tracking=30, vision_detection=8,
-                  highlevel_frames=60, plans=5, driver_steps=100, realtime_s=6.0, realtime_wall_s=19.0, lockstep_s=2.5,
+                  highlevel_frames=60, plans=5, driver_steps=100, ik_solves=200, realtime_s=6.0, realtime_wall_s=19.0, lockstep_s=2.5,
                   lockstep_wall_s=16.0, under_load_s=5.0, under_load_wall_s=16.0, budget_s=100.0,
                   campaign_trials=2, campaign_duration=2.0, campaign_wall_s=600.0)

@@ -162,3 +162,43 @@ def plan_ms(n: int, seed: int = 0) -> dict:
             ms.append((time.perf_counter() - t0) * 1e3)
         out[mode] = {**stats(ms), "failed": failed}
     return out
+
+
+def servo_ik_us(n: int) -> dict:
+    """us per servo IK solve (``solve_plate_orientation``, warm-started from the last solution, nullspace
+    towards home: the servo's per-tick call) with each kinematics engine, on the iiwa station and on the FR3
+    from its description, along the same slowly varying tilt sequence, the engines alternating tick by tick
+    so that the machine's load hits both alike; their median ratio is the figure that means something on a
+    loaded machine. ``max_joint_difference_rad``: the largest difference between the engines' solutions."""
+    import math as _m
+
+    from ballplate_common.arm import ArmSetup, station_description
+    from ballplate_common.kinematics import rpy_matrix
+    from ballplate_common.plate import plate_rotation
+    from ballplate_common.station import StationConfig
+    from hil_sim.franka_robot.config import fr3_description
+
+    tool = np.eye(4)
+    tool[:3, :3] = rpy_matrix(_m.pi, 0.0, 0.0)
+    arms = {"iiwa": station_description(StationConfig(), "bench"),
+            "fr3": fr3_description((0.0, -_m.pi / 4, 0.0, -3 * _m.pi / 4, 0.0, _m.pi / 2, 0.0), tool)}
+    tilts = [plate_rotation(0.15 * _m.sin(0.011 * k), 0.15 * _m.cos(0.017 * k)) for k in range(n)]
+    out: dict[str, Any] = {"solves": n}
+    for name, desc in arms.items():
+        setups = {e: ArmSetup.from_description(desc, e) for e in ("numpy", "pinocchio")}
+        q = {e: s.home.copy() for e, s in setups.items()}
+        times: dict[str, list[float]] = {e: [] for e in setups}
+        worst = 0.0
+        for R in tilts:
+            for e, s in setups.items():
+                t0 = time.perf_counter()
+                res = s.arm.solve_pose(R, s.plate_center, q[e], q_comfort=s.home, nullspace_gain=0.2,
+                                       max_iterations=20)
+                times[e].append((time.perf_counter() - t0) * 1e6)
+                q[e] = res.q
+            worst = max(worst, float(np.max(np.abs(q["numpy"] - q["pinocchio"]))))
+        out[name] = {"numpy": stats(times["numpy"]),
+                     "numpy_vs_pinocchio_median_ratio": float(np.median(times["numpy"]) / np.median(times["pinocchio"])),
+                     "max_joint_difference_rad": worst,
+                     "pinocchio": stats(times["pinocchio"]) | {"version": setups["pinocchio"].arm.engine_note}}
+    return out

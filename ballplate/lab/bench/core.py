@@ -13,7 +13,7 @@ import numpy as np
 
 from .bench_plan import FULL, QUICK, BenchPlan
 from .campaign_throughput import campaign_trials_per_hour
-from .components import driver_step_ms, plan_ms, render_ms, vision_ms
+from .components import driver_step_ms, plan_ms, render_ms, servo_ik_us, vision_ms
 from .highlevel_frame import highlevel_frame_ms
 from .lockstep import lockstep_rtf
 from .machine import load_average, machine_info
@@ -25,7 +25,7 @@ from .zenoh_rtt import zenoh_rtt_us
 REALTIME_KEYS = ("servo_period_error_us", "reference_period_error_us", "servo_vs_reference_p99_ratio",
                  "e2e_latency_ms")
 FIGURES = ("render_ms_per_stereo_pair", "vision_ms_per_stereo_pair", "highlevel_frame_ms", "plan_ms",
-           "kinematic_step_ms",
+           "kinematic_step_ms", "servo_ik_us",
            "zenoh_rtt_us", *REALTIME_KEYS, "lockstep_rtf", "cpu_ms_per_sim_s", "realtime_under_load")
 OPTIONAL_FIGURES = ("campaign_trials_per_hour",)
 """Figures that take many minutes: measured only when ``--only`` names them, never in the default set."""
@@ -85,6 +85,8 @@ def run_bench(quick: bool = False, runs_dir: str | Path | None = None,
     if "kinematic_step_ms" in want:
         result["kinematic_step_ms"] = figure("driver step (kinematic vs pybullet)",
                                              lambda: driver_step_ms(plan.driver_steps))
+    if "servo_ik_us" in want:
+        result["servo_ik_us"] = figure("servo IK (numpy vs pinocchio)", lambda: servo_ik_us(plan.ik_solves))
     if "zenoh_rtt_us" in want:
         result["zenoh_rtt_us"] = figure("zenoh rtt", lambda: zenoh_rtt_us(plan.rtt_small, plan.rtt_image))
 

@@ -53,6 +53,10 @@ def summary_lines(r: dict) -> list[str]:
         ("kinematic driver step [ms/5 ms period]", ks.get("kinematic_step_ms")),
         ("pybullet driver step [ms/5 ms period]", ks.get("pybullet_step_ms")),
         ("kinematic/pybullet step median", f"{ks.get('kinematic_vs_pybullet_median_ratio'):.2f}")])
+    lines += _figure(r, "servo_ik_us", "servo IK [us/solve]", lambda ik: [
+        (f"servo IK {arm} {engine} [us/solve]", ik[arm][engine]) for arm in ("iiwa", "fr3") for engine in
+        ("numpy", "pinocchio")] + [(f"servo IK {arm} numpy/pinocchio median",
+                                    f"{ik[arm]['numpy_vs_pinocchio_median_ratio']:.2f}") for arm in ("iiwa", "fr3")])
     lines += _figure(r, "vision_ms_per_stereo_pair", "vision [ms/pair]", lambda v: [
         ("vision tracking [ms/pair]", v.get("tracking")), ("vision detection [ms/pair]", v.get("detection"))])
     lines += _figure(r, "highlevel_frame_ms", "high-level frame [ms]", lambda h: [
