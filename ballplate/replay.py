@@ -67,6 +67,17 @@ def _servo(conf: dict[str, Any], node: "ReplayNode") -> Any:
     return ServoService(ServoConfig.from_dict(conf), node)
 
 
+def _recorded_engine(run_dir: Path, node: str) -> str | None:
+    """The kinematics engine the run's servo resolved ``auto`` to (its stats file), or None."""
+    if node != "servo":
+        return None
+    try:
+        engine = json.loads((run_dir / "stats" / "servo.json").read_text()).get("kinematics")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    return engine if engine in ("numpy", "pinocchio") else None
+
+
 def _recorded_arm(rec_path: Path, namespace: str) -> msgs.ArmDescriptionMsg | None:
     """The arm description the robot published in the run (None: a recording from before it did)."""
     topic = keys.ARM_DESCRIPTION.key(namespace)
@@ -376,15 +387,20 @@ def replay(run_dir: str | Path, node: str = "high-level", params: dict[str, Any]
     from ballplate_runtime.realtime import single_thread_opencv
 
     single_thread_opencv(log)        # as the service process does (OpenCV's own threads off)
+    engine = _recorded_engine(Path(run_dir), node)
+    if engine is not None and "kinematics" not in params:   # the engine the run's IK used, bit for bit
+        conf = {**conf, "kinematics": engine}
     rnode = ReplayNode(conf.get("name", node), rec.namespace)
     rnode.arm = _recorded_arm(rec.path, rec.namespace)
     if rnode.arm is None and conf.get("arm_source", "robot") == "robot":
         log.warning("%s holds no arm description (recorded before the robot served one): the %s takes the "
                     "station config's arm", rec.path, node)
         conf = {**conf, "arm_source": "station"}
+    from ballplate_runtime.arm_source import ArmSourceError
+
     try:
         service = kind.make(conf, rnode)
-    except (TypeError, ValueError) as exc:   # ConfigError is a ValueError
+    except (TypeError, ValueError, ArmSourceError) as exc:   # ConfigError is a ValueError
         raise ReplayError(f"{node} config{' with ' + ', '.join(params) if params else ''}: "
                           f"{str(exc).splitlines()[0]}") from None
     own = set(rnode.published)

@@ -1,4 +1,5 @@
-"""Kinematics of the serial arm holding the plate, parsed from its URDF (numpy only, no pybullet).
+"""Kinematics of the serial arm holding the plate, parsed from its URDF (numpy; no pybullet). The IK's pose and
+Jacobian may instead come from Pinocchio when it is installed (:data:`Engine`): the same numbers, faster.
 
 The 200 Hz servo calls :meth:`ArmModel.solve_plate_orientation` every tick, so FK and the Jacobian are
 written for speed (precomputed fixed transforms, Rodrigues rotations, no scipy in the loop) and the IK is a

@@ -408,9 +408,7 @@ class ArmDescriptionMsg(Message, frozen=True, tag="ArmDescription/1"):
             raise MessageError(f"joint count out of range ({n})")
         _finite_seq("home_position", self.home_position, n)
         for name in ("position_lower", "position_upper", "velocity_limit", "effort_limit"):
-            values = getattr(self, name)
-            if len(values) != n or any(math.isnan(v) for v in values):
-                raise MessageError(f"{name} must have {n} values, none NaN")
+            _finite_seq(name, getattr(self, name), n)   # a continuous joint: its software range, finite
         if any(lo > hi for lo, hi in zip(self.position_lower, self.position_upper)):
             raise MessageError("a joint's lower position limit is above its upper")
         if any(not v > 0 for v in self.velocity_limit):

@@ -364,7 +364,10 @@ class RobotDriver(abc.ABC):
         their kinematics from it (``arm_source: "robot"``). None: this driver cannot describe its arm, and
         the services need ``arm_source: "station"``."""
         self._require("arm_description()", CONFIGURED_STATES)
-        return self._arm_description()
+        try:
+            return self._arm_description()
+        except Exception as exc:
+            raise self._fail("arm_description()", exc) from exc
 
     def _arm_description(self) -> msgs.ArmDescriptionMsg | None:
         return None

@@ -346,6 +346,8 @@ def test_standalone_high_level_exit_status_says_whether_its_maneuver_finished(ze
 
     from ballplate_runtime.bus import Node
     from ballplate.scenarios import RunConfig
+    from ballplate_common import keys
+    from tests.support import serve_station_arm
 
     conf = RunConfig.build("paper-test-1").highlevel_config(str(tmp_path))
     conf.update(exit_when_done=exit_when_done, max_duration=120.0)
@@ -356,10 +358,17 @@ def test_standalone_high_level_exit_status_says_whether_its_maneuver_finished(ze
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         with Node("watcher") as w:
+            serve_station_arm(w)   # as the robot's container would: the high level waits for it, then acquires
             deadline = time.monotonic() + 60
             while "high-level" not in w.alive_nodes() and time.monotonic() < deadline and p.poll() is None:
                 time.sleep(0.2)
             assert "high-level" in w.alive_nodes(), "the high level did not come up"
+            deadline = time.monotonic() + 60     # past its arm query (answered at once) into its frame loop
+            while time.monotonic() < deadline and p.poll() is None:
+                status = w.query(keys.NODE_STATUS, timeout=1.0, node="high-level")
+                if status is not None and status.state == "active":
+                    break
+                time.sleep(0.2)
         p.send_signal(signal.SIGTERM)
         out, _ = p.communicate(timeout=60)
     finally:

@@ -146,6 +146,12 @@ def test_replay_of_the_servo_is_identical(run_dir):
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
     out = json.loads(res.stdout)
     assert out["keys"][f"{NS}/robot/joint_command"]["replayed"] > 300
+    # the arm came from the recording (the robot's description), the IK engine from the servo's stats
+    engine = json.loads((Path(run_dir) / "stats" / "servo.json").read_text())["kinematics"]
+    assert engine in ("numpy", "pinocchio")
+    from ballplate.replay import _recorded_arm
+
+    assert _recorded_arm(Path(run_dir) / "bus.mcap", NS).joint_names[0] == "lbr_iiwa_joint_1"
 
 
 def test_a_changed_gain_differs_and_the_diff_names_the_keys(run_dir):

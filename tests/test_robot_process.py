@@ -357,3 +357,36 @@ def test_a_failed_driver_keeps_the_reason_in_every_later_lifecycle_message() -> 
     errors = [(d, drv) for s, d, drv in io.states if s == "error"]
     assert len(errors) >= 2 and {drv for _, drv in errors} >= {"error", "unconfigured"}, io.states
     assert all("encoder cable cut" in d for d, _ in errors), io.states
+
+
+def test_an_unusable_arm_description_ends_the_robot_process_naming_it() -> None:
+    """A driver whose description is not a chain of its joints: the robot process refuses to start (exit 1,
+    the reason in its lifecycle state) rather than serve the services an arm they would drive wrongly."""
+    import msgspec
+
+    from hil_sim.kinematic_robot.driver import KinematicRobotDriver
+    from hil_sim.process.config import RobotProcessConfig
+    from hil_sim.process.io import LoopIO
+    from hil_sim.process.loop import RobotLoop
+
+    class Misdescribed(KinematicRobotDriver):
+        def _arm_description(self):
+            d = super()._arm_description()
+            return msgspec.structs.replace(d, ee_link="no_such_link")
+
+    class Capture(LoopIO):
+        def __init__(self) -> None:
+            self.states: list[tuple[str, str]] = []
+            self.served: list = []
+
+        def lifecycle(self, driver_msg, node_msg) -> None:
+            self.states.append((node_msg.state, node_msg.detail))
+
+        def arm_description(self, msg) -> None:
+            self.served.append(msg)
+
+    cfg = RobotProcessConfig.from_dict({"driver": "kinematic", "duration": 0.2, "publish_images": False})
+    io = Capture()
+    assert RobotLoop(Misdescribed(cfg.driver_settings()), cfg, io).run() == 1
+    assert io.served == []
+    assert any(s == "error" and "arm description is not usable" in d and "no_such_link" in d for s, d in io.states)

@@ -166,7 +166,8 @@ def test_servo_certificate_receives_no_image_and_the_link_shows_nothing(tmp_path
         with lock:
             spy_keys = {k.split(":", 1)[1] for k in got if k.startswith("spy") and not k.endswith(":bytes")}
         assert img not in spy_keys and n(f"spy-img:{img}") == 0, got        # ... and not one image
-        assert spy_keys <= {keys.JOINT_STATE.pattern, keys.PLATE_SETPOINT.pattern, keys.CLOCK_TICK.pattern}, got
+        assert spy_keys <= {keys.JOINT_STATE.pattern, keys.PLATE_SETPOINT.pattern, keys.CLOCK_TICK.pattern,
+                            keys.ARM_DESCRIPTION.pattern}, got
     finally:
         for nd in (spy, ctl):
             if nd is not None:

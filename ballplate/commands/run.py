@@ -240,6 +240,8 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         from ballplate.run_file import effective, to_toml
 
+        args.clock = cfg.clock          # the effective clock (its default depends on the driver)
+
         sys.stdout.write(to_toml(effective(args, args.run_parser)))
         return 0
     cal = None

@@ -44,6 +44,7 @@ import numpy as np
 
 from ballplate_common import messages as msgs
 from ballplate_common.arm import ArmSetup
+from ballplate_common.kinematics import KinematicsError
 from ballplate_runtime.realtime import gc_step
 from ballplate_runtime.timing_log import TimingLog
 from hil_sim.driver import CommandError, DriverError, LifecycleError, RobotDriver, StereoFrame
@@ -134,10 +135,12 @@ class RobotLoop:
             self._publish_lifecycle()
             d.configure()
             description = d.arm_description()
+            if description is not None:   # the safe state's leveling and hold_tilt use the same arm
+                try:
+                    self._arm = ArmSetup.from_description(description)
+                except KinematicsError as exc:
+                    raise DriverError(f"the driver's arm description is not usable: {exc}") from None
             self.io.arm_description(description)   # before the clock starts: the servo builds its IK on it
-            # the safe state's leveling and hold_tilt use the same arm
-            self._arm = ArmSetup.from_description(description) if description is not None \
-                else ArmSetup.from_station(cfg.station)
             self._set_node_state("inactive")
             if cfg.out_dir is not None and d.has_ground_truth:
                 self._writer = GroundTruthWriter(Path(cfg.out_dir) / "ground_truth.csv")

@@ -320,8 +320,16 @@ def run(config: HighLevelConfig) -> int:
         try:
             service = HighLevelService(config, node, stop=stop)
         except ArmSourceError as exc:
-            log.error("%s", exc)
-            return 1
+            if not stop.is_set():
+                log.error("%s", exc)
+                return 1
+            # stopped before the robot described its arm: a normal end under the launcher; standalone (the
+            # run's verdict is our exit status) the maneuver did not finish
+            if config.exit_when_done:
+                log.error("maneuver not finished (stopped by a signal, before the robot described its arm): exit 1")
+                return 1
+            log.info("stopped before the robot described its arm")
+            return 0
         apply_scheduling(log, "high-level", priority=config.realtime_priority, cpus=config.cpu_affinity,
                          clock=config.clock)
         pace_gc(log, every=50, full_every=50 * 60)   # frames come at 50 Hz: ~1 s and ~1 min

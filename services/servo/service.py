@@ -458,6 +458,9 @@ def run(config: ServoConfig) -> int:
         try:
             service = ServoService(config, node, stop=stop)
         except ArmSourceError as exc:
+            if stop.is_set():   # stopped before the robot described its arm: a normal stop
+                log.info("stopped before the robot described its arm")
+                return 0
             log.error("%s", exc)
             return 1
         log.info("servo up (%s, %.0f Hz, watchdog %.0f ms, max tilt %.1f deg)", config.clock, config.rate_hz,
@@ -486,7 +489,7 @@ def run(config: ServoConfig) -> int:
 
             write_stats(config.stats_file, node, service=c.reject_reasons, ticks_rejected=service.ticks_guard.rejected,
                         clamped=c.clamped, watchdog_trips=c.trip_times, stalls=service.stalls,
-                        router_lost=service.router_lost)
+                        router_lost=service.router_lost, kinematics=c.arm.engine)   # replay computes as we did
     return 0
 
 

@@ -47,6 +47,10 @@ def _templates(joint_names: list[str]) -> dict[str, msgs.Message]:
         msgs.HighLevelStatus(stamp=0.5, phase="tracking", segment=0, progress=0.5, reference=[0.0, 0.0],
                              tracking_error=0.0, orientation_error=0.0, rejected=0, done=False),
         msgs.NodeStatus(stamp=0.5, node="servo", state="active", counters={"frames": 0.0}),
+        msgs.ArmDescriptionMsg(stamp=0.5, robot="flood", urdf="<robot name='flood'/>", ee_link="plate",
+                               ee_from_plate=eye, world_from_base=eye, plate_center=[0.6, 0.0, 0.7],
+                               home_position=z, joint_names=list(joint_names), position_lower=[-1.0] * n,
+                               position_upper=[1.0] * n, velocity_limit=[1.0] * n, effort_limit=[1.0] * n),
     ]
     return {m.schema_name(): m for m in out}
 
@@ -94,6 +98,8 @@ _RANGE: dict[str, list[dict[str, Any]]] = {
     "PlateSetpoint": [{"roll": 0.6}, {"pitch": -1.0}, {"roll_rate": 20.0}, {"pitch_rate": -11.0}],
     "ServoStatus": [{"plate_roll": 1.0}, {"setpoint_age": -5.0}, {"rejected": -1}, {"clamped": -3}],
     "BallEstimate": [{"orientation": [1.0] * 8}],
+    "ArmDescription": [{"urdf": "not xml"}, {"position_lower": [5.0] * 7}, {"velocity_limit": [0.0] * 7},
+                       {"home_position": [0.0] * 3}, {"ee_link": ""}],
     "HighLevelStatus": [{"progress": 1.5}, {"progress": -0.1}, {"tracking_error": -1.0}, {"segment": -1},
                           {"reference": [0.0, 0.0, 0.0]}, {"rejected": -2}, {"orientation_error": 4.0}],
 }
