@@ -25,8 +25,10 @@ class ArmSetup:
     robot: str                 # what is behind it, for logs
 
     @classmethod
-    def from_station(cls, station: StationConfig, robot: str = "", engine: Engine = "numpy") -> "ArmSetup":
-        arm = station.arm_model(engine)
+    def from_station(cls, station: StationConfig, robot: str = "", engine: Engine = "numpy",
+                     arm: ArmModel | None = None) -> "ArmSetup":
+        """The station's arm, plate centre and home (``arm`` given: that model instead of the station's)."""
+        arm = arm if arm is not None else station.arm_model(engine)
         home = np.asarray(station.home_q, float)
         if len(home) != arm.dof:
             raise KinematicsError(f"station home posture has {len(home)} joints, the arm {arm.dof}")

@@ -83,7 +83,7 @@ class RobotLoop:
         self.sleep: Callable[[float], bool] = self.stop.wait       # sleep; True if stopped meanwhile
         # safe state (the bus is gone): the driver side owns safety, as a real robot controller does
         self._safe: dict[str, Any] | None = None
-        self._arm: ArmSetup = ArmSetup.from_station(config.station)   # run(): the driver's own, once configured
+        self._arm: ArmSetup | None = None   # run(): the driver's own arm (else the station's), once configured
         self._safe_tilt: np.ndarray | None = None
         self._safe_q: np.ndarray | None = None
         self._commands: CommandStream | None = None     # realtime: the servo's commands, resampled per period
@@ -135,11 +135,11 @@ class RobotLoop:
             self._publish_lifecycle()
             d.configure()
             description = d.arm_description()
-            if description is not None:   # the safe state's leveling and hold_tilt use the same arm
-                try:
-                    self._arm = ArmSetup.from_description(description)
-                except KinematicsError as exc:
-                    raise DriverError(f"the driver's arm description is not usable: {exc}") from None
+            try:   # the safe state's leveling and hold_tilt use the same arm
+                self._arm = ArmSetup.from_description(description) if description is not None \
+                    else ArmSetup.from_station(cfg.station)
+            except KinematicsError as exc:
+                raise DriverError(f"the driver's arm description is not usable: {exc}") from None
             self.io.arm_description(description)   # before the clock starts: the servo builds its IK on it
             self._set_node_state("inactive")
             if cfg.out_dir is not None and d.has_ground_truth:
@@ -221,6 +221,7 @@ class RobotLoop:
 
     def _solve_hold(self, tilt: tuple[float, float]) -> np.ndarray:
         a = self._arm
+        assert a is not None
         res = a.arm.solve_plate_orientation(tuple(tilt), self.driver.read().position, a.plate_center,
                                             q_comfort=a.home, max_iterations=200, position_tolerance=1e-9,
                                             rotation_tolerance=1e-9)
@@ -286,6 +287,7 @@ class RobotLoop:
             q = np.asarray(self.driver.read().position, float)
             from ballplate_common.plate import roll_pitch
 
+            assert self._arm is not None
             self._safe_tilt = np.array(roll_pitch(self._arm.arm.world_from_plate(q)[:3, :3]), float)
             self._safe_q = q
             log.error("safe state at t=%.3f: %s; leveling the plate and holding it%s", t, reason,
@@ -316,6 +318,7 @@ class RobotLoop:
         self._safe_tilt = tilt = np.zeros(2) if n <= step else tilt * (1.0 - step / n)
         if n > 0.0:
             a = self._arm
+            assert a is not None
             res = a.arm.solve_plate_orientation((float(tilt[0]), float(tilt[1])), self._safe_q, a.plate_center,
                                                 q_comfort=a.home, max_iterations=50)
             self._safe_q = res.q
@@ -346,14 +349,10 @@ class RobotLoop:
         if self._hold_q is not None:
             d.write(self._hold_q, None)
             return
-        if self.cfg.clock == "lockstep":
-            # the command of this period (a frame exchange brought those of the periods after it too)
-            cmd = self.io.latest_command(self.driver.now())
-            target = None if cmd is None else (cmd.position, cmd.velocity)
-        elif self._commands is not None:
+        if self._commands is not None:      # realtime: the stream resampled at this period's instant
             target = self._interpolated()
-        else:
-            cmd = self.io.latest_command()
+        else:   # lockstep: this period's command (a frame exchange brought the later ones too); else the newest
+            cmd = self.io.latest_command(self.driver.now() if self.cfg.clock == "lockstep" else None)
             target = None if cmd is None else (cmd.position, cmd.velocity)
         if target is None:
             d.check_watchdog()       # commands stopped: the driver holds after its command_timeout

@@ -88,10 +88,7 @@ class HighLevel:
         self.cfg = config
         self.params = config.params
         self.M = config.params.reduced_mass
-        if setup is None:
-            st = config.station
-            setup = ArmSetup(arm, np.asarray(st.plate_center, float), np.asarray(st.home_q, float), "given") \
-                if arm is not None else ArmSetup.from_station(st)
+        setup = setup or ArmSetup.from_station(config.station, arm=arm)
         self.arm = setup.arm
         self.nominal_world_from_plate = np.eye(4)
         self.nominal_world_from_plate[:3, 3] = setup.plate_center

@@ -61,11 +61,7 @@ class ServoCore:
         """``setup``: the arm to drive (the service passes the robot's description); else ``arm`` with the
         station's plate centre and home posture; else the station's arm."""
         self.cfg = config
-        if setup is None:
-            st = config.station
-            setup = ArmSetup(arm, np.asarray(st.plate_center, float), np.asarray(st.home_q, float), "given") \
-                if arm is not None else ArmSetup.from_station(st)
-        self.setup = setup
+        self.setup = setup = setup or ArmSetup.from_station(config.station, arm=arm)
         self.arm, self.center, self.home = setup.arm, setup.plate_center, setup.home
         if len(self.home) != self.arm.dof:
             raise ValueError(f"home posture has {len(self.home)} joints, the arm {self.arm.dof}")

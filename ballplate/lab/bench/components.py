@@ -170,8 +170,6 @@ def servo_ik_us(n: int) -> dict:
     from its description, along the same slowly varying tilt sequence, the engines alternating tick by tick
     so that the machine's load hits both alike; their median ratio is the figure that means something on a
     loaded machine. ``max_joint_difference_rad``: the largest difference between the engines' solutions."""
-    import math as _m
-
     from ballplate_common.arm import ArmSetup, station_description
     from ballplate_common.kinematics import rpy_matrix
     from ballplate_common.plate import plate_rotation
@@ -179,10 +177,10 @@ def servo_ik_us(n: int) -> dict:
     from hil_sim.franka_robot.config import fr3_description
 
     tool = np.eye(4)
-    tool[:3, :3] = rpy_matrix(_m.pi, 0.0, 0.0)
+    tool[:3, :3] = rpy_matrix(math.pi, 0.0, 0.0)
     arms = {"iiwa": station_description(StationConfig(), "bench"),
-            "fr3": fr3_description((0.0, -_m.pi / 4, 0.0, -3 * _m.pi / 4, 0.0, _m.pi / 2, 0.0), tool)}
-    tilts = [plate_rotation(0.15 * _m.sin(0.011 * k), 0.15 * _m.cos(0.017 * k)) for k in range(n)]
+            "fr3": fr3_description((0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, 0.0), tool)}
+    tilts = [plate_rotation(0.15 * math.sin(0.011 * k), 0.15 * math.cos(0.017 * k)) for k in range(n)]
     out: dict[str, Any] = {"solves": n}
     for name, desc in arms.items():
         setups = {e: ArmSetup.from_description(desc, e) for e in ("numpy", "pinocchio")}
