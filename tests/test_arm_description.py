@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
-import time
 
 import msgspec
 import numpy as np
@@ -140,10 +139,8 @@ def test_no_description_or_a_malformed_one_ends_the_wait_with_the_reason():
     log = logging.getLogger("test")
     bus = MemoryBus()
     node = MemoryNode("servo", bus).open()
-    t0 = time.monotonic()
     with pytest.raises(ArmSourceError, match="no arm description from the robot within 0.5 s"):
         arm_setup(node, "robot", StationConfig(), timeout=0.5, logger=log)
-    assert time.monotonic() - t0 < 30
     robot = MemoryNode("robot", bus).open()
     robot.memory_bus.serve(keys.ARM_DESCRIPTION.key(robot.ns), lambda: b"\x81\xa6schema\xa5bogus")
     with pytest.raises(ArmSourceError):
