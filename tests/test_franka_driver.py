@@ -512,9 +512,11 @@ def test_ballplate_run_drives_the_fr3_cell_and_judges_it_from_the_cells_truth(tm
     rows = list(csv.DictReader(open(out / "ground_truth.csv")))
     assert len(rows) >= 100                                 # the cell's truth, a row per period
     report = json.loads((out / "report.json").read_text())
-    goal = report["config"]["goal"]
-    last = rows[-1]
+    goal, end = report["config"]["goal"], report["end_time"]
+    # the verdict's row: the cell's truth at the run's end (the robot writes on until it is stopped)
+    last = [r for r in rows if end is None or float(r["t"]) <= end + 1e-9][-1]
     truth = math.hypot(float(last["x"]) - goal[0], float(last["y"]) - goal[1])
+    assert report["metrics"]["sim_time"][1] == pytest.approx(float(last["t"]), abs=1e-9)
     assert report["metrics"]["final_position_error"] == pytest.approx(truth, abs=1e-9)
     assert report["status"] != "completed"
     assert not (out / "franka-sim").exists() or "Stopping server" in (out / "franka-sim" / "franka-sim.log").read_text()
