@@ -106,6 +106,18 @@ class _Member:
     wake: float = -1.0                 # the wake of its newest accepted ack
 
 
+@dataclass
+class PendingTick:
+    """A tick published and not fully acked yet (:meth:`LockstepMaster.begin`)."""
+
+    seq: int
+    t: float
+    stage: str
+    joins: int                       # the master's join count when it was published
+    start: float                     # monotonic, for the stall timeout
+    waiting_for: list["_Member"]
+
+
 class LockstepMaster:
     """The clock side. ``tick()`` publishes one tick and blocks until every live participant acked it."""
 
@@ -226,13 +238,33 @@ class LockstepMaster:
         """Publish tick ``seq`` and wait for every live participant's ack; the earliest ``wake`` among those
         acks (None: nobody asked for a time). A participant that registered meanwhile (a restart) has not been
         asked yet: a sense tick then returns ``t`` itself as the wake, so that the next period is an exchange."""
-        start = time.monotonic()
+        pending = self.begin(seq, t, period, stage, stamps)
+        done, wake = self.wait(pending)
+        assert done
+        return wake
+
+    def begin(self, seq: int, t: float, period: float, stage: msgs.TickStage = "all",
+              stamps: list[float] | None = None) -> "PendingTick":
+        """Publish tick ``seq`` without waiting: :meth:`wait` collects its acks (one tick at a time)."""
         with self._cv:
-            joins = self.joins
+            pending = PendingTick(seq, t, stage, self.joins, time.monotonic(),
+                                  # registered by now: it subscribed the tick before declaring its token, so it
+                                  # receives this one
+                                  [m for m in self._live.values() if not m.excluded])
             self._now, self._seq = t, seq
-            # registered by now: it subscribed the tick before declaring its token, so it receives this one
-            waiting_for = {m for m in self._live.values() if not m.excluded}
         self._tick_pub.put(msgs.ClockTick(stamp=t, seq=seq, period=period, stage=stage, stamps=stamps or []))
+        return pending
+
+    def poke(self) -> None:
+        """Something a :meth:`wait`'s ``until`` looks at changed (called from any thread)."""
+        with self._cv:
+            self._cv.notify_all()
+
+    def wait(self, tick: "PendingTick", until: "Callable[[], bool] | None" = None) -> tuple[bool, float | None]:
+        """Wait for the acks of ``tick`` (as :meth:`tick`): ``(True, wake)`` once every participant waited for
+        acked (or left, was dropped, or the wait was stopped or aborted); ``(False, None)`` as soon as
+        ``until()`` is true before that (checked whenever :meth:`poke` is called)."""
+        seq, t, waiting_for = tick.seq, tick.t, tick.waiting_for
         with self._cv:
             while True:
                 # participants that left or were replaced are not waited for; ones that joined meanwhile start
@@ -241,9 +273,11 @@ class LockstepMaster:
                 pending = [m for m in waiting_for if id(m) in live and not m.excluded and m.acked < seq]
                 if not pending or (self._stop is not None and self._stop.is_set()) \
                         or (self._abort is not None and self._abort()):
-                    if stage == "sense" and self.joins != joins:
-                        return t
-                    return min((m.wake for m in waiting_for if m.acked >= seq and m.wake >= 0), default=None)
+                    if tick.stage == "sense" and self.joins != tick.joins:
+                        return True, t
+                    return True, min((m.wake for m in waiting_for if m.acked >= seq and m.wake >= 0), default=None)
+                if until is not None and until():
+                    return False, None
                 now = time.monotonic()
                 if any(m.acked >= seq for m in waiting_for):   # someone answered this tick: join clocks run
                     for m in pending:
@@ -254,11 +288,11 @@ class LockstepMaster:
                     if not m.ever_acked and m.first_waited is not None and now - m.first_waited >= self.join_timeout:
                         m.excluded = f"registered but no ack within {self.join_timeout:g} s"
                         self._drop(m, m.excluded, logging.ERROR)
-                    elif now - start >= self.stall_timeout:
+                    elif now - tick.start >= self.stall_timeout:
                         m.excluded = f"no ack for {self.stall_timeout:.0f} s"
                         self._drop(m, m.excluded, logging.ERROR)
                     else:
                         left.append((m.first_waited + self.join_timeout if m.first_waited is not None
-                                     and not m.ever_acked else start + self.stall_timeout) - now)
+                                     and not m.ever_acked else tick.start + self.stall_timeout) - now)
                 if left:
                     self._cv.wait(min(min(left), 0.1))

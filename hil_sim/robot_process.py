@@ -66,7 +66,8 @@ def run_process(config: RobotProcessConfig, stop: threading.Event | None = None)
             from ballplate_runtime.stats import write_stats
 
             write_stats(config.stats_file, node, sim_time=s.sim_time, periods=s.periods, frames=s.frames,
-                        exchanges=s.exchanges, commands=s.commands, commands_extrapolated=s.extrapolated,
+                        exchanges=s.exchanges, stepped_before_acks=s.stepped_before_acks, commands=s.commands,
+                        commands_extrapolated=s.extrapolated,
                         command_age=s.command_age_summary(),
                         stalls=s.stalls, wall_time=s.wall_time, image_blackouts=loop.blackouts.summary(),
                         image_link=loop.image_link.summary() if loop.image_link is not None else None,

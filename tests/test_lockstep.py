@@ -222,3 +222,29 @@ def test_a_participant_dropped_for_silence_is_waited_for_again_once_it_acks_the_
     assert tk.still_waiting()                     # waited for again
     part.ack(tick)
     assert tk.returned()
+
+
+def test_a_begun_tick_waits_until_its_condition_or_its_acks(bus):
+    """``begin`` publishes without waiting; ``wait(until=...)`` returns (False, None) once ``until()`` holds
+    (re-checked on ``poke``), and (True, wake) once every participant acked, whatever ``until`` says."""
+    master = LockstepMaster(bus("robot"), stall_timeout=600.0)
+    node = bus("servo")
+    part = LockstepParticipant(node, "servo")
+    wait_participants(master, {"servo"})
+    pending = master.begin(0, 0.0, PERIOD, "act", [0.0, PERIOD])
+    tick = next_tick(node)
+    assert tick.seq == 0 and tick.stage == "act" and list(tick.stamps) == [0.0, PERIOD]
+    flag = threading.Event()
+    result: list = []
+    waiter = threading.Thread(target=lambda: result.append(master.wait(pending, flag.is_set)), daemon=True)
+    waiter.start()
+    waiter.join(0.3)
+    assert waiter.is_alive()                  # no ack, condition false: still waiting
+    flag.set()
+    master.poke()
+    waiter.join(BOUND)
+    assert result == [(False, None)]          # the condition ended the wait, the tick is still due
+    part.ack(tick, wake=3 * PERIOD)
+    assert master.wait(pending, lambda: False) == (True, 3 * PERIOD)
+    assert master.wait(pending, lambda: True) == (True, 3 * PERIOD)   # acked: done, whatever the condition
+    assert master.dropped == []

@@ -4,7 +4,8 @@ with the periods up to the next exchange) and one per control period give the sa
 The real stack (router, robot, servo, high level; real rendering and vision) under the ``paper`` profile, whose
 image latency, jitter and drops move the pairs off the 20 ms grid, and with a vision blackout, which makes the
 high level ask for frames without images (its ``wake``): both patterns must reach every period at which someone
-has work, and nobody may see anything earlier or later than in the other."""
+has work, and nobody may see anything earlier or later than in the other. The frame pattern also steps an act
+tick's periods as their commands arrive (before the acks): that must not change the world either."""
 from __future__ import annotations
 
 import io
@@ -48,6 +49,9 @@ def test_frame_and_period_exchanges_give_identical_worlds(tmp_path):
     ex = stats["frame"]["exchanges"]
     assert 0.9 * CAP * 50 <= ex <= 1.3 * CAP * 50, ex
     assert stats["period"]["exchanges"] == 0
+    # and the act stage was pipelined: periods stepped on their command's arrival, before the servo's ack
+    # (how many depends on the machine's scheduling, not the world: the rows above are identical)
+    assert stats["frame"]["stepped_before_acks"] > 0 and stats["period"]["stepped_before_acks"] == 0
     # the blackout was a blackout (frames without images ran in both, at the same times: the estimates agree)
     rep = json.loads((frame / "report.json").read_text())
     assert rep["status"] == "failed"

@@ -124,6 +124,47 @@ def test_known_rotations_are_recovered_when_good():
     assert max(errs) < 0.05, sorted(errs)[-3:]
 
 
+def _random_plate_cases(n: int, seed: int):
+    """n (world_from_plate, centre, orientation): plate tilted up to 0.05 rad, ball anywhere within 15 cm of the
+    plate centre, orientation uniform."""
+    from ballplate_common.plate import plate_rotation
+
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        T = np.eye(4)
+        T[:3, :3] = plate_rotation(*rng.uniform(-0.05, 0.05, 2))
+        T[:3, 3] = DEFAULT_STATION.plate_center
+        xy = rng.uniform(-0.15, 0.15, 2)
+        yield T, T[:3, :3] @ np.array([xy[0], xy[1], RHO]) + T[:3, 3], \
+            Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+
+
+@pytest.mark.parametrize("image, median_max, p90_max", [
+    ({"noise_sigma": 2.0}, 0.005, 0.02),
+    ({"noise_sigma": 4.0, "blur_px": 0.8, "contrast": 0.7}, 0.01, 0.045),    # the paper profile's image keys
+])
+def test_dots_cut_by_the_limb_do_not_bias_the_estimate(image, median_max, p90_max):
+    """A dot that reaches the limb's unused band is seen cut, its centroid pulled towards the camera (up to
+    0.1 rad for the large markers): flagged ``truncated``, it constrains only its direction across the plane of
+    the line of sight. Over 120 random poses anywhere on a tilted plate the good estimates (given the true
+    orientation as the prior, as the high level's fusion does) are within ``median_max`` (median) and
+    ``p90_max`` (90th percentile). Measured before the cut dots were told apart (every dot's centroid taken as
+    its direction): median 0.0096 / p90 0.026 rad on ideal images, 0.015 / 0.041-0.045 under the paper keys;
+    after: 0.0020 / 0.012 and 0.0056 / 0.039."""
+    ov = OrientationVision(CALIB, RHO)
+    errs, cut = [], 0
+    for i, (T, c, R) in enumerate(_random_plate_cases(120, seed=42)):
+        ren = StereoRenderer(CALIB, PARAMS, seed=1000 * i, appearance=CODED, **image)
+        e = ov.estimate(*ren.render(T, c, R), c, prior=R)
+        cut += sum(d.truncated for d in e.dots)
+        if e.ok:
+            errs.append(geodesic_distance(e.R, R))
+    assert cut > 20                         # the case is common: the assertion below is about it
+    assert len(errs) >= 0.4 * 120, len(errs)
+    assert np.median(errs) <= median_max and np.percentile(errs, 90) <= p90_max, \
+        (np.median(errs), np.percentile(errs, 90))
+
+
 def test_a_plain_ball_gives_no_good_estimate():
     """The plain ball's six alike dots cannot be told apart: never a good estimate from them."""
     ren = StereoRenderer(CALIB, PARAMS, noise_sigma=2.0, seed=6)

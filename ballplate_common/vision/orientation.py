@@ -10,15 +10,19 @@ given the ball's centre (the position vision's measurement) and the known radius
 2. each pixel's ray is intersected with the sphere; a dot's direction from the centre is the darkness-weighted
    mean of its pixels' surface normals (each pixel weighted by the sphere area it covers), its integrated
    darkness (``(1 - gain) x`` the dot's area on the unit sphere, blur-invariant) and its core contrast are
-   its signature; the two views' dots of one marker are merged;
+   its signature; a dot that reaches the limb's unused band is flagged ``truncated`` (its centroid is pulled
+   towards the camera, within the plane of the line of sight and the dot); the two views' dots of one marker
+   are merged, a whole view of it outweighing a cut one;
 3. identification: the two most salient dots about 90 deg apart fix the frame up to the 24 rotations of the
-   cube; each hypothesis is fitted (Wahba / Kabsch, :meth:`scipy.spatial.transform.Rotation.align_vectors`),
+   cube; each hypothesis is fitted (Wahba / Kabsch, as :meth:`scipy.spatial.transform.Rotation.align_vectors`),
    the remaining dots assigned to the nearest marker, and scored by the dots' angular residuals, the
-   signatures against the markers', and markers that should have been seen plainly but were not;
+   signatures against the markers', and markers that should have been seen plainly but were not; the best is
+   fitted to the whole dots when two or more are seen, else refined (Gauss-Newton) with each cut dot
+   constraining only its direction across the plane of its line of sight;
 4. quality: the dots used, the angular RMS of the fit, and the score margin to the second-best hypothesis
    (``margin`` small = ambiguous); ``ok`` when all three are good.
 
-Pure: numpy, OpenCV and scipy only.
+Pure: numpy and OpenCV only.
 """
 from __future__ import annotations
 
@@ -28,9 +32,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..camera import CameraIntrinsics, StereoCalibration
+from ..kinematics import rotation_exp
 from .stereo import SIDES, cam_from_world, intrinsics, pixels_to_rays
 
 
@@ -61,6 +65,7 @@ MARKERS: tuple[Marker, ...] = (
     Marker("+z", 2, +1, 0.30, 0.65), Marker("-z", 2, -1, 0.18, 0.65),
 )
 _DIRS = np.array([m.direction for m in MARKERS])
+_X, _Y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
 _LOG_D = np.log([m.darkness for m in MARKERS])
 _CONTRAST = np.array([1.0 - m.gain for m in MARKERS])
 
@@ -93,6 +98,7 @@ class Dot:
     contrast: float
     view_cos: float         # cosine between the dot's normal and the line of sight (the best view's)
     sides: tuple[str, ...]
+    truncated: bool = False  # it reaches the limb's unused band: its centroid is pulled towards the viewer
 
 
 @dataclass(frozen=True)
@@ -131,6 +137,78 @@ def _ray_grid(intr: CameraIntrinsics) -> np.ndarray:
     return grid
 
 
+def _wahba(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum w |a - R b|^2 (Kabsch, by the SVD of the 3x3 attitude profile): what
+    ``Rotation.align_vectors(a, b, weights=w)`` returns (to 2e-14 over 2000 random cases of 2-6 dots), in a
+    quarter of its time."""
+    u, _, vt = np.linalg.svd((a * w[:, None]).T @ b)
+    if np.linalg.det(u @ vt) < 0.0:
+        u[:, 2] = -u[:, 2]
+    return u @ vt
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross costs ~20 us of argument handling on 3-vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _refine_cut(R: np.ndarray, seen: list[np.ndarray], body: list[np.ndarray], cut: list[bool],
+                view: list[np.ndarray], weight: list[float], iterations: int = 3) -> np.ndarray:
+    """Gauss-Newton on R from the Wahba fit, where a dot cut by the limb constrains only the component of its
+    direction across the plane of the line of sight and the dot: a cut cap's centroid is pulled towards the
+    viewer within that plane (symmetry), never across it. A dot seen whole constrains both components. Left
+    as it was when fewer than three constraints remain."""
+    seen_r, body_r, basis_r, w_r = [], [], [], []      # one row per constrained component
+    for m, e_b, c, v, wt in zip(seen, body, cut, view, weight):
+        if c:
+            a = _cross(v, m)
+            na = math.sqrt(float(a @ a))
+            if na < 1e-6:       # centred on the line of sight: no across direction
+                continue
+            basis = [a / na]
+        else:
+            e1 = _cross(m, _X if abs(m[0]) < 0.9 else _Y)
+            e1 /= math.sqrt(float(e1 @ e1))
+            basis = [e1, _cross(m, e1)]
+        for b in basis:
+            seen_r.append(m)
+            body_r.append(e_b)
+            basis_r.append(b)
+            w_r.append(wt)
+    if len(w_r) < 3:
+        return R
+    M, E_b, B, W = np.array(seen_r), np.array(body_r), np.array(basis_r), np.array(w_r)
+    for _ in range(iterations):
+        E = E_b @ R.T
+        # residual b.(m - e); d e = omega x e, so d(b.e)/d omega = e x b
+        J = np.cross(E, B)
+        r = np.einsum("ij,ij->i", B, M - E)
+        H = J.T @ (J * W[:, None])
+        if np.linalg.cond(H) > 1e8:
+            return R
+        omega = np.linalg.solve(H, J.T @ (W * r))
+        if float(np.linalg.norm(omega)) > 0.3:     # not a refinement of the fit: keep what we have
+            return R
+        R = rotation_exp(omega) @ R
+        if float(np.linalg.norm(omega)) < 1e-9:
+            break
+    return R
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (linear), by one partition: numpy's general path costs ~20x more on a dot's few
+    hundred pixels, per dot per frame."""
+    n = x.size
+    pos = q / 100.0 * (n - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(x, (lo, hi))
+    a, b = float(part[lo]), float(part[hi])
+    g = pos - lo
+    # numpy's lerp, the same rounding: from the nearer end
+    return b - (b - a) * (1.0 - g) if g >= 0.5 else a + (b - a) * g
+
+
 def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, center_world: np.ndarray,
                rho: float, cfg: OrientationConfig, side: str) -> list[Dot]:
     C = T_cw[:3, :3] @ center_world + T_cw[:3, 3]
@@ -153,31 +231,41 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
     b = rays @ C
     disc = b * b - (C @ C - rho * rho)
     hit = disc > 0.0
-    t = b - np.sqrt(np.maximum(disc, 0.0))
-    n = (rays * t[:, None] - C) / rho                           # outward normal, camera axes
-    view_cos = -np.einsum("ij,ij->i", n, rays)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t = b - root
+    # the normal n = (t ray - C) / rho meets the (unit) ray at n.ray = (t - b) / rho: the view cosine is the root's
+    view_cos = root / rho
     use = hit & (view_cos >= cfg.min_view_cos)
     ratio = roi.astype(np.float64).ravel() / np.maximum(shade.astype(np.float64).ravel(), 1.0)
     dip = (use & (ratio < cfg.dip_threshold)).reshape(h, w).astype(np.uint8)
     count, lab = cv2.connectedComponents(dip, connectivity=8)
     if count <= 1:
         return []
-    # sphere area per pixel (unit sphere): the pixel's solid angle x depth^2 / (cos x rho^2)
-    pix_sr = (t * t) / (f * f) / np.maximum(view_cos, 1e-3) / (rho * rho)
+    # pixels next to the ball's unused band (the limb) or off the ball: a dot that reaches them is cut there
+    cut = cv2.dilate((~use).reshape(h, w).astype(np.uint8), np.ones((3, 3), np.uint8)).ravel()
     R_wc = T_cw[:3, :3].T
     lab = lab.ravel()
+    # only the dips' pixels need their normal and sphere area: a few hundred of the ROI's thousands
+    px = np.flatnonzero(lab)
+    px = px[np.argsort(lab[px], kind="stable")]
+    bounds = np.searchsorted(lab[px], np.arange(1, count + 1))
+    n_px = (rays[px] * t[px, None] - C) / rho                       # outward normal, camera axes
+    # sphere area per pixel (unit sphere): the pixel's solid angle x depth^2 / (cos x rho^2)
+    sr_px = (t[px] * t[px]) / (f * f) / np.maximum(view_cos[px], 1e-3) / (rho * rho)
+    ratio_px = ratio[px]
+    cut_px = cut[px]
     # one dot can fall apart into several dips (near the limb, in noise): dips whose mean normals are closer
     # than any two markers could be (>= 1 rad apart) are one dot
-    groups: list[tuple[np.ndarray, np.ndarray]] = []     # (pixel indices, mean normal)
-    for i in range(1, count):
-        idx = np.flatnonzero(lab == i)
-        m = n[idx].mean(axis=0)
-        m /= max(np.linalg.norm(m), 1e-12)
+    groups: list[tuple[np.ndarray, np.ndarray]] = []     # (indices into px, mean normal)
+    for i in range(count - 1):
+        idx = np.arange(bounds[i], bounds[i + 1])
+        m = n_px[idx].mean(axis=0)
+        m /= max(math.sqrt(float(m @ m)), 1e-12)
         for g, (gi, gm) in enumerate(groups):
             if float(gm @ m) > math.cos(0.5):
                 gi = np.concatenate((gi, idx))
-                gm = n[gi].mean(axis=0)
-                groups[g] = (gi, gm / max(np.linalg.norm(gm), 1e-12))
+                gm = n_px[gi].mean(axis=0)
+                groups[g] = (gi, gm / max(math.sqrt(float(gm @ gm)), 1e-12))
                 break
         else:
             groups.append((idx, m))
@@ -185,30 +273,35 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
     for idx, _ in groups:
         if idx.size < cfg.min_pixels:
             continue
-        dark = np.clip(1.0 - ratio[idx], 0.0, 1.0)
-        wgt = dark * pix_sr[idx]
-        d = (n[idx] * wgt[:, None]).sum(axis=0)
-        norm = np.linalg.norm(d)
+        dark = np.clip(1.0 - ratio_px[idx], 0.0, 1.0)
+        wgt = dark * sr_px[idx]
+        d = wgt @ n_px[idx]
+        norm = math.sqrt(float(d @ d))
         if norm <= 0.0:
             continue
         d /= norm
-        vc = float(-d @ (C + rho * d) / np.linalg.norm(C + rho * d))
+        e = C + rho * d
+        vc = float(-d @ e) / math.sqrt(float(e @ e))
         if vc < cfg.dot_view_cos:
             continue
-        contrast = float(np.percentile(dark, 85))
-        dots.append(Dot(R_wc @ d, math.log(max(float(wgt.sum()), 1e-6)), contrast, vc, (side,)))
+        dots.append(Dot(R_wc @ d, math.log(max(float(wgt.sum()), 1e-6)), _percentile(dark, 85.0), vc, (side,),
+                        bool(cut_px[idx].any())))
     return dots
 
 
 def _merge(dots: list[Dot], merge_rad: float) -> list[Dot]:
+    """The two views' dots of one marker as one: weighted by how squarely each view sees it; a view that sees
+    the whole dot outweighs one that sees it cut by the limb (whose centroid is biased) twentyfold."""
     out: list[Dot] = []
     for d in sorted(dots, key=lambda d: -d.view_cos):
         for j, o in enumerate(out):
             if o.sides != d.sides and math.acos(min(1.0, float(o.direction @ d.direction))) < merge_rad:
-                w0, w1 = o.view_cos, d.view_cos
+                w0 = o.view_cos * (0.05 if o.truncated and not d.truncated else 1.0)
+                w1 = d.view_cos * (0.05 if d.truncated and not o.truncated else 1.0)
                 v = w0 * o.direction + w1 * d.direction
                 out[j] = Dot(v / np.linalg.norm(v), (w0 * o.log_darkness + w1 * d.log_darkness) / (w0 + w1),
-                             (w0 * o.contrast + w1 * d.contrast) / (w0 + w1), o.view_cos, o.sides + d.sides)
+                             (w0 * o.contrast + w1 * d.contrast) / (w0 + w1), o.view_cos, o.sides + d.sides,
+                             o.truncated and d.truncated)
                 break
         else:
             out.append(d)
@@ -278,39 +371,59 @@ class OrientationVision:
         if not pairs:
             return none
         views = [(self._eye[s] - c) / np.linalg.norm(self._eye[s] - c) for s in SIDES]
-        scored: list[tuple[float, float, np.ndarray, list[int]]] = []   # (score, its prior term, R, labels)
         V = np.array(views)                                                   # (2, 3)
-        for i, j in pairs:
-            Rs = _frame(D[i], D[j]) @ _HYP_BODY_T                              # (24, 3, 3): each label pair's R
-            pred = np.einsum("kc,hrc->hkr", _DIRS, Rs)                         # (24, 6, 3) marker directions
-            ang = np.arccos(np.clip(np.einsum("nr,hkr->hnk", D, pred), -1.0, 1.0))   # (24, N, 6)
-            cost_nk = (ang * trust[None, :, None] / cfg.angle_sigma) ** 2 + sig[None]
-            k_best = np.argmin(cost_nk, axis=2)                                # (24, N)
-            c_best = np.take_along_axis(cost_nk, k_best[..., None], 2)[..., 0]
-            a_best = np.take_along_axis(ang, k_best[..., None], 2)[..., 0]
-            explained = (a_best < 0.4) & (c_best < cfg.outlier_cost)
-            cost = np.where(explained, c_best, cfg.outlier_cost).sum(axis=1)   # (24,)
-            facing = np.einsum("hkr,vr->hkv", pred, V).max(axis=2) >= cfg.unseen_view_cos   # (24, 6)
-            for h in range(len(Rs)):
-                labels = [int(k) if e else -1 for k, e in zip(k_best[h], explained[h])]
-                unseen = sum(1 for k in np.flatnonzero(facing[h]) if k not in labels)
-                prior_cost = 0.0
-                if prior is not None:
-                    cosang = (np.trace(np.asarray(prior, float).T @ Rs[h]) - 1.0) / 2.0
-                    prior_cost = (math.acos(np.clip(cosang, -1.0, 1.0)) / cfg.prior_sigma) ** 2
-                scored.append((float(cost[h]) + cfg.unseen_cost * unseen + prior_cost, prior_cost, Rs[h], labels))
-        scored.sort(key=lambda s: s[0])
-        best_cost, best_prior, R, labels = scored[0]
+        # every seed pair's 24 hypotheses at once, in the order (pair, hypothesis): ties keep that order
+        Rs = np.concatenate([_frame(D[i], D[j]) @ _HYP_BODY_T for i, j in pairs])   # (H, 3, 3) each one's R
+        pred = np.einsum("kc,hrc->hkr", _DIRS, Rs)                          # (H, 6, 3) marker directions
+        ang = np.arccos(np.clip(np.einsum("nr,hkr->hnk", D, pred), -1.0, 1.0))   # (H, N, 6)
+        cost_nk = (ang * trust[None, :, None] / cfg.angle_sigma) ** 2 + sig[None]
+        k_best = np.argmin(cost_nk, axis=2)                                 # (H, N)
+        c_best = np.take_along_axis(cost_nk, k_best[..., None], 2)[..., 0]
+        a_best = np.take_along_axis(ang, k_best[..., None], 2)[..., 0]
+        explained = (a_best < 0.4) & (c_best < cfg.outlier_cost)
+        cost = np.where(explained, c_best, cfg.outlier_cost).sum(axis=1)    # (H,)
+        labels_h = np.where(explained, k_best, -1)                          # (H, N)
+        facing = np.einsum("hkr,vr->hkv", pred, V).max(axis=2) >= cfg.unseen_view_cos   # (H, 6)
+        seen = (labels_h[:, :, None] == np.arange(6)[None, None, :]).any(axis=1)         # (H, 6)
+        unseen = np.count_nonzero(facing & ~seen, axis=1)
+        prior_cost = np.zeros(len(Rs))
+        if prior is not None:
+            # trace(prior^T R) of each hypothesis
+            cosang = (np.einsum("rc,hrc->h", np.asarray(prior, float), Rs) - 1.0) / 2.0
+            prior_cost = (np.arccos(np.clip(cosang, -1.0, 1.0)) / cfg.prior_sigma) ** 2
+        score = cost + cfg.unseen_cost * unseen + prior_cost
+        order = np.argsort(score, kind="stable")
+        best = int(order[0])
+        best_cost, best_prior, R = float(score[best]), float(prior_cost[best]), Rs[best]
+        labels = [int(k) for k in labels_h[best]]
         # the runner-up: the best hypothesis that is a different orientation (several seeds give the same one)
-        others = [(cst, pc) for cst, pc, Ro, _ in scored[1:] if np.trace(Ro.T @ R) < 1.0 + 2.0 * math.cos(0.5)]
-        margin = others[0][0] - best_cost if others else math.inf
-        margin_images = min((cst - pc for cst, pc in others), default=math.inf) - (best_cost - best_prior)
+        rest = order[1:]
+        other = rest[np.einsum("hrc,rc->h", Rs[rest], R) < 1.0 + 2.0 * math.cos(0.5)]
+        margin = float(score[other[0]]) - best_cost if other.size else math.inf
+        margin_images = (float(np.min(score[other] - prior_cost[other])) if other.size else math.inf) \
+            - (best_cost - best_prior)
         used = [n_ for n_, k in enumerate(labels) if k >= 0 and labels.count(k) == 1]
         if len(used) < 2:
             return OrientationEstimate(None, tuple(dots), tuple(labels), math.inf, margin, len(used), margin_images)
+        whole = [n_ for n_ in used if not dots[n_].truncated]
+        if len(whole) >= 2:      # the dots seen whole fix the rotation; the cut ones would only bias it
+            used = whole
         w = np.array([trust[n_] ** 2 for n_ in used])
-        rot, _ = Rotation.align_vectors(D[used], _DIRS[[labels[n_] for n_ in used]], weights=w)
-        R = rot.as_matrix()
-        res = np.arccos(np.clip(np.einsum("ij,ij->i", D[used], _DIRS[[labels[n_] for n_ in used]] @ R.T), -1, 1))
+        R = _wahba(D[used], _DIRS[[labels[n_] for n_ in used]], w)
+        if len(whole) < len(used):
+            R = _refine_cut(R, [D[n_] for n_ in used], [_DIRS[labels[n_]] for n_ in used],
+                            [dots[n_].truncated for n_ in used], [V[SIDES.index(dots[n_].sides[0])] for n_ in used],
+                            w.tolist())
+        pred_used = _DIRS[[labels[n_] for n_ in used]] @ R.T
+        res = np.arccos(np.clip(np.einsum("ij,ij->i", D[used], pred_used), -1, 1))
+        for i, n_ in enumerate(used):
+            if dots[n_].truncated:
+                # a cut dot's centroid is pulled towards the viewer, by less than its marker's radius: within
+                # that, only its residual across the plane of its line of sight counts
+                v = V[SIDES.index(dots[n_].sides[0])]
+                pull = math.acos(np.clip(float(pred_used[i] @ v), -1, 1)) - math.acos(np.clip(float(D[n_] @ v), -1, 1))
+                if -0.02 <= pull <= MARKERS[labels[n_]].radius_rad:
+                    a = _cross(v, D[n_])
+                    res[i] = min(res[i], abs(float(a @ (D[n_] - pred_used[i]))) / max(math.sqrt(float(a @ a)), 1e-9))
         return OrientationEstimate(R, tuple(dots), tuple(labels), float(np.sqrt(np.mean(res ** 2))), float(margin),
                                    len(used), float(margin_images))

@@ -281,24 +281,37 @@ def plate_constrained(calib: StereoCalibration, world_from_plate: np.ndarray, rh
     else:
         xy = np.asarray(initial_xy, float)[:2].copy()
 
+    # Gauss-Newton on 2 parameters in plain floats: numpy's per-call overhead on 2x2 and 3x3 arrays was
+    # ~5x the arithmetic (a consistency check runs it at least once a frame)
+    rows = [(tuple(map(float, R.ravel())), tuple(map(float, t)), float(intr.fx), float(intr.fy), float(intr.cx),
+             float(intr.cy), float(meas[0]), float(meas[1]), w) for _, intr, R, t, meas, w in cams]
+    x, y = float(xy[0]), float(xy[1])
     for _ in range(iterations):
-        JtJ = np.zeros((2, 2))
-        Jtr = np.zeros(2)
-        p = np.array([xy[0], xy[1], rho])
-        for _, intr, R, t, meas, w in cams:
-            X = R @ p + t
-            z = X[2]
-            proj = np.array([intr.fx * X[0] / z + intr.cx, intr.fy * X[1] / z + intr.cy])
-            dproj = np.array([[intr.fx / z, 0.0, -intr.fx * X[0] / z**2],
-                              [0.0, intr.fy / z, -intr.fy * X[1] / z**2]])
-            J = dproj @ R[:, :2]
-            r = proj - meas
-            JtJ += w * J.T @ J
-            Jtr += w * J.T @ r
-        step = np.linalg.solve(JtJ + 1e-12 * np.eye(2), -Jtr)
-        xy = xy + step
-        if float(np.abs(step).max()) < 1e-9:
+        a11 = a12 = a22 = g1 = g2 = 0.0
+        for (r00, r01, r02, r10, r11, r12, r20, r21, r22), (t0, t1, t2), fx, fy, cx, cy, m0, m1, w in rows:
+            X0 = r00 * x + r01 * y + r02 * rho + t0
+            X1 = r10 * x + r11 * y + r12 * rho + t1
+            iz = 1.0 / (r20 * x + r21 * y + r22 * rho + t2)
+            e0 = fx * X0 * iz + cx - m0                 # reprojection residual, px
+            e1 = fy * X1 * iz + cy - m1
+            u, v = X0 * iz, X1 * iz
+            j00, j01 = fx * iz * (r00 - u * r20), fx * iz * (r01 - u * r21)   # d(proj)/d(x, y)
+            j10, j11 = fy * iz * (r10 - v * r20), fy * iz * (r11 - v * r21)
+            a11 += w * (j00 * j00 + j10 * j10)
+            a12 += w * (j00 * j01 + j10 * j11)
+            a22 += w * (j01 * j01 + j11 * j11)
+            g1 += w * (j00 * e0 + j10 * e1)
+            g2 += w * (j01 * e0 + j11 * e1)
+        a11 += 1e-12
+        a22 += 1e-12
+        det = a11 * a22 - a12 * a12
+        if not det > 0.0 or not math.isfinite(det):
             break
+        s0, s1 = (a12 * g2 - a22 * g1) / det, (a12 * g1 - a11 * g2) / det
+        x, y = x + s0, y + s1
+        if max(abs(s0), abs(s1)) < 1e-9:
+            break
+    xy = np.array([x, y])
 
     p = np.array([xy[0], xy[1], rho])
     errs: dict[str, float] = {}

@@ -106,34 +106,36 @@ class EdgeSampler:
         self._phi_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def _trig(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) [cos phi, sin phi] and [-sin phi, cos phi] of N equally spaced cone angles."""
         if n not in self._phi_cache:
             phi = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-            self._phi_cache[n] = (np.cos(phi), np.sin(phi))
+            c, s = np.cos(phi), np.sin(phi)
+            self._phi_cache[n] = (np.column_stack((c, s)), np.column_stack((-s, c)))
         return self._phi_cache[n]
 
     def boundary(self, view: SphereView, n_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Ideal pixels (N, 2) of the silhouette at N equally spaced cone angles, unit tangents, outward
         unit normals, and the px-per-rad scale of the half-angle along each normal."""
         intr = self.intr
-        cphi, sphi = self._trig(n_points)
-        e1, e2 = view.basis()
+        cs, cs_perp = self._trig(n_points)
+        E = np.array(view.basis())                                # (2, 3): e1, e2
         ca, sa = math.cos(view.half_angle), math.sin(view.half_angle)
-        radial = np.outer(cphi, e1) + np.outer(sphi, e2)
+        radial = cs @ E
         q = ca * view.direction + sa * radial                     # rays on the cone
-        dq_phi = np.outer(-sphi, e1) + np.outer(cphi, e2)         # (/ sa) tangent direction
+        dq_phi = cs_perp @ E                                      # (/ sa) tangent direction
         dq_alpha = -sa * view.direction + ca * radial             # outward (d/d alpha)
         z = q[:, 2:3]
         f = np.array([intr.fx, intr.fy])
         p = f * q[:, :2] / z + np.array([intr.cx, intr.cy])
-        t = f * (dq_phi[:, :2] * z - q[:, :2] * dq_phi[:, 2:3]) / z**2
-        t /= np.sqrt(np.sum(t * t, axis=1, keepdims=True))
-        out = f * (dq_alpha[:, :2] * z - q[:, :2] * dq_alpha[:, 2:3]) / z**2
-        n = np.column_stack((t[:, 1], -t[:, 0]))
-        scale = np.sum(n * out, axis=1)
+        fz2 = f / (z * z)
+        t = fz2 * (dq_phi[:, :2] * z - q[:, :2] * dq_phi[:, 2:3])
+        t /= np.hypot(t[:, 0], t[:, 1])[:, None]
+        out = fz2 * (dq_alpha[:, :2] * z - q[:, :2] * dq_alpha[:, 2:3])
+        n = t[:, ::-1] * np.array([1.0, -1.0])                   # (t_y, -t_x)
+        scale = n[:, 0] * out[:, 0] + n[:, 1] * out[:, 1]
         flip = scale < 0
         n[flip] *= -1.0
-        scale = np.abs(scale)
-        return p, t, n, scale
+        return p, t, n, np.abs(scale)
 
     def sample(self, image: np.ndarray, view: SphereView, n_points: int | None = None) -> EdgeSamples:
         cfg = self.config
@@ -160,9 +162,8 @@ class EdgeSampler:
         sm, s0, sp = s[rows, j - 1], s[rows, j], s[rows, j + 1]
         found = inside & (s0 >= cfg.min_gradient)
         den = sm - 2.0 * s0 + sp
-        delta = np.zeros(N)
-        ok = den < 0
-        delta[ok] = np.clip(0.5 * (sm[ok] - sp[ok]) / den[ok], -0.5, 0.5)
+        ok = den < 0                                             # a peak: the parabola's vertex is its offset
+        delta = np.where(ok, np.clip(0.5 * (sm - sp) / np.where(ok, den, -1.0), -0.5, 0.5), 0.0)
         offset = j - cfg.search_px + delta
         pts = p + offset[:, None] * n
         pts[~found] = np.nan
@@ -170,17 +171,17 @@ class EdgeSampler:
 
 
 def _tukey_weights(r: np.ndarray, c: float) -> np.ndarray:
-    u = r / c
-    w = (1.0 - u * u) ** 2
-    w[np.abs(u) >= 1.0] = 0.0
-    return w
+    w = np.maximum(1.0 - (r / c) ** 2, 0.0)      # 0 beyond c
+    return w * w
 
 
 def _median(x: np.ndarray) -> float:
     n = len(x)
-    part = x.copy()
-    part.partition(n // 2)
-    return float(part[n // 2]) if n % 2 else 0.5 * float(part[n // 2] + part[: n // 2].max())
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return 0.5 * float(part[h - 1] + part[h])
 
 
 def fit_view(rays: np.ndarray, row_scale: np.ndarray, initial: SphereView, config: TrackerConfig
@@ -193,6 +194,7 @@ def fit_view(rays: np.ndarray, row_scale: np.ndarray, initial: SphereView, confi
     """
     w = initial.direction / math.cos(initial.half_angle)
     A0 = rays * row_scale[:, None]
+    Ab = np.column_stack((A0, row_scale))          # one product gives the normal equations and their right side
     res = A0 @ w - row_scale
     weights = np.ones(len(rays))
     sigma = floor = config.min_scale_px
@@ -204,16 +206,19 @@ def fit_view(rays: np.ndarray, row_scale: np.ndarray, initial: SphereView, confi
         weights = _tukey_weights(res, config.tukey_c * sigma)
         if np.count_nonzero(weights) < 4:
             break
-        Aw = A0 * weights[:, None]
-        w_new = np.linalg.solve(Aw.T @ A0, Aw.T @ row_scale)
-        if not np.isfinite(w_new).all() or float(w_new @ w_new) <= 1.0:
+        N = (A0 * weights[:, None]).T @ Ab        # (3, 4): [A^T W A | A^T W b]
+        # cv2.solve: a quarter of np.linalg.solve's time on a 3x3 (most of it is numpy's dispatch)
+        ok, sol = cv2.solve(N[:, :3], N[:, 3:], flags=cv2.DECOMP_LU)
+        w_new = sol[:, 0]
+        w2 = float(w_new @ w_new)                  # NaN or inf if any component is
+        if not ok or not math.isfinite(w2) or w2 <= 1.0:
             break
         res_new = A0 @ w_new - row_scale
         change = float(np.abs(res_new - res).max())   # methods: no dispatch overhead
         w, res = w_new, res_new
         if change < 1e-3 and floor <= config.min_scale_px:   # px
             break
-    nw = float(np.linalg.norm(w))
+    nw = math.sqrt(float(w @ w))
     view = SphereView(w / nw, math.acos(min(1.0, 1.0 / nw)) if nw > 1.0 else initial.half_angle)
     weights = _tukey_weights(res, config.tukey_c * sigma)
     return view, res, weights, sigma

@@ -44,6 +44,25 @@ class LoopIO:
         the earliest ``wake`` the participants asked for (None: none)."""
         return None
 
+    def begin_tick(self, seq: int, t: float, period: float, stage: msgs.TickStage,
+                   stamps: list[float]) -> None:
+        """Lockstep: publish a tick and return at once; :meth:`await_command` and :meth:`finish_tick` collect
+        its acks. An act tick's periods can then be stepped as their commands arrive, while the servo computes
+        the next ones (the same commands as after the acks: the servo computes them all from what it had)."""
+        self.tick(seq, t, period, stage, stamps)
+
+    def await_command(self, t: float) -> bool:
+        """Lockstep, in an exchange begun with :meth:`begin_tick`: return once the command of the period at ``t``
+        (one stamped at ``t`` or later) arrived, or every participant acked (then all its commands are in).
+        True: it returned on the command, before the acks."""
+        return False
+
+    def finish_tick(self) -> None:
+        """Wait for the acks of the tick begun with :meth:`begin_tick`, if any are still due."""
+
+    def abandon_tick(self) -> None:
+        """Forget the tick begun with :meth:`begin_tick` (the bus is lost: its acks may never come)."""
+
     def take_commands(self, upto: float | None = None) -> list[msgs.JointCommand]:
         """The commands received and not taken yet, in arrival order (``upto`` given: those stamped at or
         before it; later ones stay queued for their periods)."""
@@ -95,6 +114,7 @@ class ZenohIO(LoopIO):
         self._commands: list[msgs.JointCommand] = []   # received, not yet applied (a frame exchange: several)
         node.subscribe(keys.JOINT_COMMAND, self._on_command)
         self.master = None
+        self._pending_tick: Any = None     # lockstep: the act tick begun and not fully acked (begin_tick)
         self._had_participants = False
         if config.clock == "lockstep":
             from ballplate_runtime.lockstep import LockstepMaster
@@ -107,6 +127,8 @@ class ZenohIO(LoopIO):
             self._commands.append(ev.msg)
             if len(self._commands) > 256:     # nobody takes them (a hold): keep the newest
                 del self._commands[:-64]
+        if self._pending_tick is not None and self.master is not None:
+            self.master.poke()                # the loop may be waiting for this one (await_command)
 
     def discard_commands(self) -> None:
         with self._cmd_lock:
@@ -182,8 +204,37 @@ class ZenohIO(LoopIO):
     def tick(self, seq: int, t: float, period: float, stage: msgs.TickStage = "all",
              stamps: list[float] | None = None) -> float | None:
         if self.master is not None:
+            self.finish_tick()
             return self.master.tick(seq, t, period, stage, stamps)
         return None
+
+    def begin_tick(self, seq: int, t: float, period: float, stage: msgs.TickStage,
+                   stamps: list[float]) -> None:
+        if self.master is not None:
+            self.finish_tick()
+            self._pending_tick = self.master.begin(seq, t, period, stage, stamps)
+
+    def _command_arrived(self, t: float) -> bool:
+        with self._cmd_lock:
+            return any(c.stamp >= t - 1e-9 for c in self._commands)
+
+    def await_command(self, t: float) -> bool:
+        if self._pending_tick is None:
+            return False
+        assert self.master is not None
+        done, _ = self.master.wait(self._pending_tick, lambda: self._command_arrived(t))
+        if done:
+            self._pending_tick = None
+        return not done
+
+    def finish_tick(self) -> None:
+        if self._pending_tick is not None:
+            assert self.master is not None
+            self.master.wait(self._pending_tick)
+            self._pending_tick = None
+
+    def abandon_tick(self) -> None:
+        self._pending_tick = None
 
     def take_commands(self, upto: float | None = None) -> list[msgs.JointCommand]:
         # ``upto``: a frame exchange brings the commands of several periods at once (lockstep); realtime

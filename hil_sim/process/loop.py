@@ -284,6 +284,7 @@ class RobotLoop:
             t = self.driver.now()
             self._safe = {"t": t, "reason": reason, "wall": time.time(), "level_at": None, "left_at": None}
             self.stats.safe_states.append(self._safe)
+            self.io.abandon_tick()          # an act tick's remaining acks may never come
             q = np.asarray(self.driver.read().position, float)
             from ballplate_common.plate import roll_pitch
 
@@ -351,7 +352,9 @@ class RobotLoop:
             return
         if self._commands is not None:      # realtime: the stream resampled at this period's instant
             target = self._interpolated()
-        else:   # lockstep: this period's command (a frame exchange brought the later ones too); else the newest
+        else:   # lockstep: this period's command (a frame exchange brings the later ones too); else the newest
+            if self.cfg.clock == "lockstep" and self.io.await_command(self.driver.now()):
+                self.stats.stepped_before_acks += 1
             cmd = self.io.latest_command(self.driver.now() if self.cfg.clock == "lockstep" else None)
             target = None if cmd is None else (cmd.position, cmd.velocity)
         if target is None:
@@ -405,7 +408,9 @@ class RobotLoop:
                 elif k >= next_exchange:
                     wake = self.io.tick(seq, t, self.cfg.period, "sense")
                     stamps = self._exchange_periods(wake)
-                    self.io.tick(seq + 1, t, self.cfg.period, "act", stamps)
+                    # the act tick's acks are collected period by period (_apply_command): the robot steps
+                    # each period once its command is in, while the servo computes the next
+                    self.io.begin_tick(seq + 1, t, self.cfg.period, "act", stamps)
                     seq += 2
                     next_exchange = k + len(stamps)
                     self.stats.exchanges += 1

@@ -18,6 +18,7 @@ class LoopStats:
     refused: int = 0
     stalls: int = 0
     exchanges: int = 0            # lockstep frame exchanges (sense + act) run
+    stepped_before_acks: int = 0  # lockstep: act periods stepped on their command's arrival, before the acks
     extrapolated: int = 0         # realtime: periods sampled beyond the newest command (hil_sim.process.command_stream)
     command_ages: list = field(default_factory=list)   # realtime: s from the newest command's stamp to each period
     wall_time: float = 0.0
