@@ -35,7 +35,7 @@ import numpy as np
 
 from ..camera import CameraIntrinsics, StereoCalibration
 from ..kinematics import rotation_exp
-from .stereo import SIDES, cam_from_world, intrinsics, pixels_to_rays
+from .stereo import SIDES, cam_from_world, cross3, intrinsics, pixels_to_rays
 
 
 @dataclass(frozen=True)
@@ -147,9 +147,12 @@ def _wahba(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b of two 3-vectors (np.cross costs ~20 us of argument handling on 3-vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+def _across(view: np.ndarray, seen: np.ndarray) -> np.ndarray | None:
+    """The unit normal of the plane of the line of sight ``view`` and a dot's direction ``seen``: the one
+    direction in which a dot cut by the limb is unbiased (None when the dot is centred on the line of sight)."""
+    a = cross3(view, seen)
+    na = math.sqrt(float(a @ a))
+    return a / na if na >= 1e-6 else None
 
 
 def _refine_cut(R: np.ndarray, seen: list[np.ndarray], body: list[np.ndarray], cut: list[bool],
@@ -161,15 +164,14 @@ def _refine_cut(R: np.ndarray, seen: list[np.ndarray], body: list[np.ndarray], c
     seen_r, body_r, basis_r, w_r = [], [], [], []      # one row per constrained component
     for m, e_b, c, v, wt in zip(seen, body, cut, view, weight):
         if c:
-            a = _cross(v, m)
-            na = math.sqrt(float(a @ a))
-            if na < 1e-6:       # centred on the line of sight: no across direction
+            a = _across(v, m)
+            if a is None:
                 continue
-            basis = [a / na]
+            basis = [a]
         else:
-            e1 = _cross(m, _X if abs(m[0]) < 0.9 else _Y)
+            e1 = cross3(m, _X if abs(m[0]) < 0.9 else _Y)
             e1 /= math.sqrt(float(e1 @ e1))
-            basis = [e1, _cross(m, e1)]
+            basis = [e1, cross3(m, e1)]
         for b in basis:
             seen_r.append(m)
             body_r.append(e_b)
@@ -321,10 +323,9 @@ def _signature_cost(dot: Dot, cfg: OrientationConfig) -> np.ndarray:
 
 def _frame(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Orthonormal frame (columns) with u first and v in the plane of its first two axes (TRIAD)."""
-    w = np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+    w = cross3(u, v)
     w /= np.linalg.norm(w)
-    m = np.array([w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]])
-    return np.column_stack((u, m, w))
+    return np.column_stack((u, cross3(w, u), w))
 
 
 # the 24 ordered pairs of perpendicular markers: R = frame(seen_i, seen_j) @ frame(e_ki, e_kj)^T scores the
@@ -410,20 +411,20 @@ class OrientationVision:
             used = whole
         w = np.array([trust[n_] ** 2 for n_ in used])
         R = _wahba(D[used], _DIRS[[labels[n_] for n_ in used]], w)
+        seen_from = [V[SIDES.index(dots[n_].sides[0])] for n_ in used]   # each dot's best view
         if len(whole) < len(used):
             R = _refine_cut(R, [D[n_] for n_ in used], [_DIRS[labels[n_]] for n_ in used],
-                            [dots[n_].truncated for n_ in used], [V[SIDES.index(dots[n_].sides[0])] for n_ in used],
-                            w.tolist())
+                            [dots[n_].truncated for n_ in used], seen_from, w.tolist())
         pred_used = _DIRS[[labels[n_] for n_ in used]] @ R.T
         res = np.arccos(np.clip(np.einsum("ij,ij->i", D[used], pred_used), -1, 1))
         for i, n_ in enumerate(used):
             if dots[n_].truncated:
                 # a cut dot's centroid is pulled towards the viewer, by less than its marker's radius: within
                 # that, only its residual across the plane of its line of sight counts
-                v = V[SIDES.index(dots[n_].sides[0])]
+                v = seen_from[i]
                 pull = math.acos(np.clip(float(pred_used[i] @ v), -1, 1)) - math.acos(np.clip(float(D[n_] @ v), -1, 1))
-                if -0.02 <= pull <= MARKERS[labels[n_]].radius_rad:
-                    a = _cross(v, D[n_])
-                    res[i] = min(res[i], abs(float(a @ (D[n_] - pred_used[i]))) / max(math.sqrt(float(a @ a)), 1e-9))
+                a = _across(v, D[n_])
+                if a is not None and -0.02 <= pull <= MARKERS[labels[n_]].radius_rad:
+                    res[i] = min(res[i], abs(float(a @ (D[n_] - pred_used[i]))))
         return OrientationEstimate(R, tuple(dots), tuple(labels), float(np.sqrt(np.mean(res ** 2))), float(margin),
                                    len(used), float(margin_images))

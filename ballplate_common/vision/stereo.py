@@ -88,6 +88,11 @@ def intrinsics(calib: StereoCalibration, side: str) -> CameraIntrinsics:
     return calib.left if side == "left" else calib.right
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors, written out: np.cross costs ~20-30 us of argument handling on 3-vectors."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 # ----------------------------------------------------------------------------------- sphere silhouette
 @dataclass(frozen=True)
 class SphereView:
@@ -132,8 +137,7 @@ class SphereView:
         c = self.direction
         e1 = np.array([1.0, 0.0, 0.0]) - c[0] * c
         e1 /= np.linalg.norm(e1)
-        # c x e1 written out (np.cross costs ~30 us of argument handling on 3-vectors)
-        return e1, np.array([c[1] * e1[2] - c[2] * e1[1], c[2] * e1[0] - c[0] * e1[2], c[0] * e1[1] - c[1] * e1[0]])
+        return e1, cross3(c, e1)
 
     def to_dict(self) -> dict:
         return {"direction": [float(v) for v in self.direction], "half_angle": float(self.half_angle)}
