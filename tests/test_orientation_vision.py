@@ -165,6 +165,53 @@ def test_dots_cut_by_the_limb_do_not_bias_the_estimate(image, median_max, p90_ma
         (np.median(errs), np.percentile(errs, 90))
 
 
+def test_noise_and_blur_neither_make_dots_nor_pull_them():
+    """Under the paper profile's image keys (noise 4, blur 0.8 px, contrast 0.7):
+    - a view of the bare ball had ~3 dips of noise besides the markers' dots, and noise frayed a dot's edge;
+      merged with a marker's dot from the other view such a dip dragged it by up to 0.5 rad x its weight. The
+      noise is now measured, a noisy ball smoothed a little and the noise dips dropped;
+    - a dot whose edge comes within a few pixels of the limb looked whole, the blur having merged that edge
+      with the background, while its centroid was pulled towards the camera like a cut one's: such a dot
+      (from its identified marker's size) now counts as cut.
+    Over the same 120 poses as above (true prior), measured: good frames 72 -> 104 of 120, p90 0.041 -> 0.009
+    rad, p95 0.11 -> 0.011 rad; without the limb rule alone p90 0.017. Each handling, turned off, shows."""
+    from dataclasses import replace
+
+    image = {"noise_sigma": 4.0, "blur_px": 0.8, "contrast": 0.7}
+    now = OrientationVision(CALIB, RHO)
+    configs = {"now": now,
+               "no limb rule": OrientationVision(CALIB, RHO, replace(now.cfg, limb_edge_cos=0.0)),
+               "before": OrientationVision(CALIB, RHO, replace(now.cfg, presmooth_px=0.0, noise_contrast=0.0,
+                                                                limb_edge_cos=0.0))}
+    errs: dict[str, list[float]] = {k: [] for k in configs}
+    for i, (T, c, R) in enumerate(_random_plate_cases(120, seed=42)):
+        left, right = StereoRenderer(CALIB, PARAMS, seed=1000 * i, appearance=CODED, **image).render(T, c, R)
+        for name, ov in configs.items():
+            e = ov.estimate(left, right, c, prior=R)
+            if e.ok:
+                errs[name].append(geodesic_distance(e.R, R))
+    good = {k: len(v) for k, v in errs.items()}
+    p90 = {k: float(np.percentile(v, 90)) for k, v in errs.items()}
+    assert good["now"] >= 0.8 * 120 and p90["now"] <= 0.013, (good, p90)
+    assert p90["no limb rule"] > 1.4 * p90["now"], p90
+    assert good["before"] < 0.7 * 120 and p90["before"] > 2.0 * p90["now"], (good, p90)
+
+
+def test_the_noise_is_measured_on_the_ball():
+    """The noise estimate that decides the smoothing: white noise of sigma s on a shaded patch reads s over
+    its brightness within 10 %, whatever the smooth shading under it."""
+    from ballplate_common.vision.orientation import _noise_ratio
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:80, 0:80]
+    shading = 150.0 + 40.0 * np.cos(xx / 40.0) * np.cos(yy / 50.0)
+    use = ((xx - 40) ** 2 + (yy - 40) ** 2 < 35 ** 2).ravel()
+    for sigma in (2.0, 4.0, 6.0):
+        img = np.clip(np.rint(shading + rng.normal(0.0, sigma, shading.shape)), 0, 255).astype(np.uint8)
+        gray = float(np.median(img.ravel()[use]))
+        assert abs(_noise_ratio(img, use) * gray / sigma - 1.0) < 0.1, (sigma, _noise_ratio(img, use) * gray)
+
+
 def test_a_plain_ball_gives_no_good_estimate():
     """The plain ball's six alike dots cannot be told apart: never a good estimate from them."""
     ren = StereoRenderer(CALIB, PARAMS, noise_sigma=2.0, seed=6)

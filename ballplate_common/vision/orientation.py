@@ -6,7 +6,8 @@ given the ball's centre (the position vision's measurement) and the known radius
 
 1. per image, the pixels whose rays hit the sphere (the silhouette, its limb excluded) are normalised by the
    ball's own shading (a gray closing wider than the largest dot), so a dot is a dip of ``1 - gain`` whatever
-   the lighting; dips are connected components;
+   the lighting; dips are connected components; a noisy image (the noise measured on the ball) is smoothed a
+   little first, and a dip too light and too small for any marker is dropped as noise;
 2. each pixel's ray is intersected with the sphere; a dot's direction from the centre is the darkness-weighted
    mean of its pixels' surface normals (each pixel weighted by the sphere area it covers), its integrated
    darkness (``(1 - gain) x`` the dot's area on the unit sphere, blur-invariant) and its core contrast are
@@ -78,6 +79,19 @@ class OrientationConfig:
     plain_view_cos: float = 0.55      # a dot seen at least this squarely shows its true size and gray level
     oblique_contrast_loss: float = 0.2  # how much lighter than its marker an oblique dot's core may look
     dot_view_cos: float = 0.25        # a dot centred more obliquely is not used (truncated by the limb)
+    # px, Gaussian sigma: a noisy image of the ball (sensor noise above ``presmooth_above_noise`` of the ball's
+    # brightness) is smoothed this much first, so that the noise neither forms dips nor frays a dot's edge; a
+    # clean one is not (smoothing would lighten the small dots, and they would be told apart less surely)
+    presmooth_px: float = 0.5
+    presmooth_above_noise: float = 0.015
+    # a dip both this light (core contrast) and this small (log of its integrated darkness, sr) is sensor noise:
+    # under the paper's image keys such dips were ~3 a view, and one merged with a marker's dot drags it
+    noise_contrast: float = 0.15
+    noise_log_darkness: float = -4.5
+    # an identified dot is taken as cut (it constrains only its direction across its line of sight) when its
+    # marker's edge comes within this view cosine of the limb (~4 px on the ball's ~28 px radius): under blur
+    # it looks whole there while its centroid is pulled towards the viewer (measured: p95 0.029 -> 0.019 rad)
+    limb_edge_cos: float = 0.45
     merge_rad: float = 0.5            # the two views' dots closer than this are one marker (markers: >= 1.57)
     angle_sigma: float = 0.05         # rad, a dot direction's error
     log_darkness_sigma: float = 0.3
@@ -211,6 +225,17 @@ def _percentile(x: np.ndarray, q: float) -> float:
     return b - (b - a) * (1.0 - g) if g >= 0.5 else a + (b - a) * g
 
 
+def _noise_ratio(roi: np.ndarray, use: np.ndarray) -> float:
+    """The sensor noise of the ball's pixels relative to their brightness: the robust spread (MAD) of the
+    4-neighbour Laplacian, which white noise of sigma s gives sqrt(20) s and the smooth shading next to none."""
+    lap = cv2.Laplacian(roi, cv2.CV_16S, ksize=1).ravel()[use]
+    if lap.size < 50:
+        return 0.0
+    gray = _percentile(roi.ravel()[use].astype(np.float64), 50.0)
+    mad = _percentile(np.abs(lap).astype(np.float64), 50.0)
+    return 1.4826 * mad / math.sqrt(20.0) / max(gray, 1.0)
+
+
 def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, center_world: np.ndarray,
                rho: float, cfg: OrientationConfig, side: str) -> list[Dot]:
     C = T_cw[:3, :3] @ center_world + T_cw[:3, 3]
@@ -225,9 +250,6 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
     if x1 - x0 < 8 or y1 - y0 < 8:
         return []
     roi = image[y0:y1, x0:x1]
-    # the bare ball's shading: a closing wider than the largest dot fills the dots with their surroundings
-    k = 2 * int(math.ceil(0.42 * r_px)) + 1
-    shade = cv2.morphologyEx(roi, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     h, w = roi.shape
     rays = _ray_grid(intr)[y0:y1, x0:x1].reshape(-1, 3)
     b = rays @ C
@@ -238,6 +260,11 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
     # the normal n = (t ray - C) / rho meets the (unit) ray at n.ray = (t - b) / rho: the view cosine is the root's
     view_cos = root / rho
     use = hit & (view_cos >= cfg.min_view_cos)
+    if cfg.presmooth_px > 0.0 and _noise_ratio(roi, use) > cfg.presmooth_above_noise:
+        roi = cv2.GaussianBlur(roi, (0, 0), cfg.presmooth_px)
+    # the bare ball's shading: a closing wider than the largest dot fills the dots with their surroundings
+    k = 2 * int(math.ceil(0.42 * r_px)) + 1
+    shade = cv2.morphologyEx(roi, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     ratio = roi.astype(np.float64).ravel() / np.maximum(shade.astype(np.float64).ravel(), 1.0)
     dip = (use & (ratio < cfg.dip_threshold)).reshape(h, w).astype(np.uint8)
     count, lab = cv2.connectedComponents(dip, connectivity=8)
@@ -286,8 +313,10 @@ def _view_dots(image: np.ndarray, intr: CameraIntrinsics, T_cw: np.ndarray, cent
         vc = float(-d @ e) / math.sqrt(float(e @ e))
         if vc < cfg.dot_view_cos:
             continue
-        dots.append(Dot(R_wc @ d, math.log(max(float(wgt.sum()), 1e-6)), _percentile(dark, 85.0), vc, (side,),
-                        bool(cut_px[idx].any())))
+        log_darkness, contrast = math.log(max(float(wgt.sum()), 1e-6)), _percentile(dark, 85.0)
+        if contrast < cfg.noise_contrast and log_darkness < cfg.noise_log_darkness:
+            continue
+        dots.append(Dot(R_wc @ d, log_darkness, contrast, vc, (side,), bool(cut_px[idx].any())))
     return dots
 
 
@@ -406,7 +435,14 @@ class OrientationVision:
         used = [n_ for n_, k in enumerate(labels) if k >= 0 and labels.count(k) == 1]
         if len(used) < 2:
             return OrientationEstimate(None, tuple(dots), tuple(labels), math.inf, margin, len(used), margin_images)
-        whole = [n_ for n_ in used if not dots[n_].truncated]
+        # a dot is cut where the images show it cut, and also where its marker, at the identified size,
+        # reaches close to the limb: there the blur merges its edge with the background before it can touch
+        # the unused band (the shading's closing cannot fill a dot open to the background), so it looks whole
+        # while its centroid is pulled towards the viewer as a cut one's is
+        cut = {n_: dots[n_].truncated or math.cos(math.acos(min(1.0, dots[n_].view_cos))
+                                                  + MARKERS[labels[n_]].radius_rad) < cfg.limb_edge_cos
+               for n_ in used}
+        whole = [n_ for n_ in used if not cut[n_]]
         if len(whole) >= 2:      # the dots seen whole fix the rotation; the cut ones would only bias it
             used = whole
         w = np.array([trust[n_] ** 2 for n_ in used])
@@ -414,11 +450,11 @@ class OrientationVision:
         seen_from = [V[SIDES.index(dots[n_].sides[0])] for n_ in used]   # each dot's best view
         if len(whole) < len(used):
             R = _refine_cut(R, [D[n_] for n_ in used], [_DIRS[labels[n_]] for n_ in used],
-                            [dots[n_].truncated for n_ in used], seen_from, w.tolist())
+                            [cut[n_] for n_ in used], seen_from, w.tolist())
         pred_used = _DIRS[[labels[n_] for n_ in used]] @ R.T
         res = np.arccos(np.clip(np.einsum("ij,ij->i", D[used], pred_used), -1, 1))
         for i, n_ in enumerate(used):
-            if dots[n_].truncated:
+            if cut[n_]:
                 # a cut dot's centroid is pulled towards the viewer, by less than its marker's radius: within
                 # that, only its residual across the plane of its line of sight counts
                 v = seen_from[i]
