@@ -487,8 +487,10 @@ class RunConfig:
             **({"plan_bound": self.plan_bound} if self.plan_bound is not None else {}),
             **({"calibration": self.calibration} if self.calibration is not None else {}),
             # the orientation is measured to ~0.02 rad: corrections can aim at the run's own tolerance, and a
-            # small residual is nudged out at the cost of at most half the position tolerance
-            **({"ball_markers": True, "orientation_tolerance": 0.8 * self.tolerance_rad, "max_corrections": 4,
+            # small residual is nudged out at the cost of at most half the position tolerance. A correction
+            # executes to ~0.05 rad (as far off as the tolerance), so it may take several: 4 left 6 of the first
+            # 30 problems of the `paper` campaign out of tolerance with their beliefs right, 8 left 2
+            **({"ball_markers": True, "orientation_tolerance": 0.8 * self.tolerance_rad, "max_corrections": 8,
                 "nudge_limit": 0.5 * self.tolerance_mm / 1000.0}
                if self.ball == "marked" else {}),
         }

@@ -266,6 +266,26 @@ def test_a_small_horizontal_residual_is_nudged_out_by_rolling_beside_the_goal(tm
           f"{1e3 * np.linalg.norm(q_f - TEST1['goal']):.2f} mm")
 
 
+def test_a_correction_starts_from_the_edge_for_a_ball_just_beyond_it(tmp_path):
+    """A goal on the workspace's edge: the ball may settle a fraction of a millimetre beyond the bound (campaign
+    trial 37 under `paper`: x = 0.16534 m, goal 0.16484, bound 0.165), and its correction used to be refused
+    (start outside the workspace), ending the run 0.10 rad off. Up to EDGE_SLACK beyond, the correction starts
+    from the nearest point inside; farther out it is still refused."""
+    from services.highlevel.planning import EDGE_SLACK, ManeuverPlanner
+    from services.highlevel.odometry import OrientationOdometry
+
+    w = HighLevelConfig().params.workspace_half
+    goal = [w - 0.00016, 0.11322]
+    R_goal = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    cfg = HighLevelConfig.from_dict(dict(run_dir=str(tmp_path), goal=goal, planner="shortest",
+                                         goal_rotation=[float(v) for v in R_goal.ravel()]))
+    planner = ManeuverPlanner(cfg)
+    odometry = OrientationOdometry(Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix() @ R_goal, RHO)
+    near = planner.correction(np.array([w + 0.00034, 0.11334]), odometry, 0.0, 0.1)
+    assert near is not None and near.waypoints[0][0] <= w and near.waypoints[-1].tolist() == goal
+    assert planner.correction(np.array([w + 2.0 * EDGE_SLACK, 0.11334]), odometry, 0.0, 0.1) is None
+
+
 @pytest.mark.parametrize("controller,gains", [("ipbc", {"kp": 1.1, "kd": 0.6, "ki": 1.2, "kdi": 0.2}),
                                               ("pid", {"kp": 5.4, "kd": 1.8, "ki": 1.7})])
 def test_regulation_holds_a_constant_reference(tmp_path, arm, controller, gains):

@@ -174,7 +174,7 @@ def test_noise_and_blur_neither_make_dots_nor_pull_them():
       with the background, while its centroid was pulled towards the camera like a cut one's: such a dot
       (from its identified marker's size) now counts as cut.
     Over the same 120 poses as above (true prior), measured: good frames 72 -> 104 of 120, p90 0.041 -> 0.009
-    rad, p95 0.11 -> 0.011 rad; without the limb rule alone p90 0.017. Each handling, turned off, shows."""
+    rad, p95 0.11 -> 0.011 rad; without the limb rule alone p90 0.017 (good 104). Either, turned off, shows."""
     from dataclasses import replace
 
     image = {"noise_sigma": 4.0, "blur_px": 0.8, "contrast": 0.7}
@@ -193,7 +193,8 @@ def test_noise_and_blur_neither_make_dots_nor_pull_them():
     good = {k: len(v) for k, v in errs.items()}
     p90 = {k: float(np.percentile(v, 90)) for k, v in errs.items()}
     assert good["now"] >= 0.8 * 120 and p90["now"] <= 0.013, (good, p90)
-    assert p90["no limb rule"] > 1.4 * p90["now"], p90
+    assert p90["no limb rule"] > 1.4 * p90["now"], p90                   # the limb rule's share
+    assert good["no limb rule"] > 1.25 * good["before"], good               # the noise handling's
     assert good["before"] < 0.7 * 120 and p90["before"] > 2.0 * p90["now"], (good, p90)
 
 

@@ -22,6 +22,7 @@ from .odometry import OrientationOdometry
 log = logging.getLogger("ballplate.high-level")
 
 MAIN_PLAN_AGREE = 0.1   # rad: a marked ball seen this close to the scenario's start orientation is planned from it
+EDGE_SLACK = 0.002    # m beyond the workspace's edge that a correction still starts from (at the edge)
 SPIN_LEAD = 0.3       # s from a correction's end to its judgement beyond settle_time (the settle's detection)
 
 
@@ -98,11 +99,17 @@ class ManeuverPlanner:
 
     def correction(self, position: np.ndarray, odometry: OrientationOdometry | FusedOrientation, stamp: float,
                    err: float) -> Correction | None:
-        """A path back to the goal planned from ``position`` (None: planning failed or the path is unsafe)."""
+        """A path back to the goal planned from ``position`` (None: planning failed or the path is unsafe).
+        A ball settled at a goal on the workspace's edge may rest a fraction of a millimetre beyond it (seen
+        at x = 0.1653 m for a goal at 0.1648, bound 0.165): up to EDGE_SLACK beyond, the plan starts from
+        the nearest point inside."""
         cfg = self.cfg
+        start = np.asarray(position, float).copy()
+        inside = np.clip(start, -self.params.workspace_half, self.params.workspace_half)
+        if float(np.max(np.abs(start - inside))) <= EDGE_SLACK:
+            start = inside
         try:
-            p = plan(position.copy(), self.goal, self.goal_R, odometry.R, mode=cfg.correction_planner,
-                     params=self.params)
+            p = plan(start, self.goal, self.goal_R, odometry.R, mode=cfg.correction_planner, params=self.params)
             ref = PathTrajectory(p.waypoints, self.limits)
             if isinstance(odometry, FusedOrientation) and odometry.rate_at(stamp) != 0.0:
                 p, ref = self._spin_aware(position, odometry, p, ref, odometry.rate_at(stamp))
