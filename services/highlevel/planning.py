@@ -112,7 +112,7 @@ class ManeuverPlanner:
             p = plan(start, self.goal, self.goal_R, odometry.R, mode=cfg.correction_planner, params=self.params)
             ref = PathTrajectory(p.waypoints, self.limits)
             if isinstance(odometry, FusedOrientation) and odometry.rate_at(stamp) != 0.0:
-                p, ref = self._spin_aware(position, odometry, p, ref, odometry.rate_at(stamp))
+                p, ref = self._spin_aware(start, odometry, p, ref, odometry.rate_at(stamp))
         except (PlanningError, ValueError) as exc:
             log.warning("correction planning failed: %s", exc)
             return None
